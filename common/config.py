@@ -1,0 +1,264 @@
+"""Typed run configuration, loaded from YAML with ``--set a.b=c`` overrides.
+
+One file describes a run and every role reads the same file (DESIGN.md §9). Defaults follow METHOD.md §5
+and ENVIRONMENTS.md; unknown keys and values of the wrong type are errors that name the key, so a typo in a
+config never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A config file or override is malformed; the message names the offending key."""
+
+
+@dataclass
+class RunConfig:
+    name: str = "default"
+    seed: int = 0
+    out_dir: str = "runs"
+
+
+@dataclass
+class EnvConfig:
+    task: str = "2s"
+    action_space: str = "xyt"  # "xyt" or "6dof"
+    workspace_x: tuple[float, float] = (0.35, 0.65)
+    workspace_y: tuple[float, float] = (-0.15, 0.15)
+    workspace_z: tuple[float, float] = (0.0, 0.3)
+    heightmap_size: int = 90
+    time_step: float = 1.0 / 240.0
+    gravity: float = -9.81
+    solver_iterations: int = 50
+    floor_stiffness: float = 3000.0
+    floor_damping: float = 100.0
+    friction: float = 1.0
+    block_scale: float = 0.6
+    object_mass: float = 0.1
+    max_steps: int = 0  # 0: the task's own cap (10, or 20 for h4)
+    settle_max_steps: int = 120
+    settle_linear: float = 0.001  # m/s
+    settle_angular: float = 0.01  # rad/s
+    perlin_noise: float = 0.0  # amplitude in metres; 0 disables it
+    pick_z_offset: float = 0.015
+    place_z_offset: float = 0.015
+
+
+@dataclass
+class ModelConfig:
+    architecture: str = "asrse3"  # "asrse3" or "fcn"
+    size: str = "compact"  # "paper" or "compact"
+    width: float = 1.0  # channel multiplier (tests and CPU runs use < 1)
+
+
+@dataclass
+class AgentConfig:
+    algorithm: str = "sdqfd"  # sdqfd | dqfd | adet | dqn | bc
+    gamma: float = 0.9
+    target: str = "nstep"  # "nstep" or "1step"
+    margin: float = 0.1
+    margin_weight: float = 0.1
+    margin_variant: str = "paper"  # "paper" or "reference" (the released code)
+    adet_beta_q1: float = 10.0
+    adet_beta_rest: float = 1.0
+    adet_weight: float = 0.01
+    huber_delta: float = 1.0
+
+
+@dataclass
+class LearnerConfig:
+    device: str = "auto"  # "auto", "cpu", "cuda"
+    precision: str = "auto"  # "auto" (bf16 autocast), "fp32", "bf16"
+    lr: float = 5e-5
+    weight_decay: float = 1e-5
+    grad_clamp: float = 1.0
+    batch_size: int = 32
+    target_update: int = 100
+    pretrain_steps: int = 10000
+    total_steps: int = 0  # 0: until the actors' episode budget is spent
+    weights_every: int = 100
+    checkpoint_seconds: float = 300.0
+    prefetch: int = 2
+    threads: int = 0  # torch intra-op threads; 0 leaves torch's default
+
+
+@dataclass
+class ReplayConfig:
+    selfplay_capacity: int = 100_000
+    expert_fraction: float = 0.5
+    min_size: int = 32
+    samples_per_insert: float = 6.4
+    spi_error: float = 2.0  # allowed deviation from the target ratio, in samples per insert
+    expert_path: str = ""
+    storage_dir: str = ""  # segment log folder; "" means <run dir>/replay
+    segment_bytes: int = 64 * 1024 * 1024
+
+
+@dataclass
+class ActorConfig:
+    count: int = 2
+    epsilon_start: float = 0.0
+    epsilon_end: float = 0.0
+    epsilon_episodes: int = 20000
+    outbox_size: int = 1024
+    resend_seconds: float = 2.0
+    episodes: int = 0  # per actor; 0 means unbounded
+
+
+@dataclass
+class ExpertConfig:
+    transitions: int = 50_000
+    workers: int = 1
+
+
+@dataclass
+class TransportConfig:
+    mode: str = "peer"  # "peer", "client" or "router"
+    connect: list[str] = field(default_factory=list)
+    listen: list[str] = field(default_factory=list)
+    shared_memory: bool = True
+    shm_pool_mb: int = 256
+    zstd: bool = False
+
+
+@dataclass
+class VizConfig:
+    enabled: bool = False
+    connect: str = ""  # gRPC url of a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy
+    save: str = ""  # .rrd path; used when connect is empty
+    every: int = 5  # log every N-th actor step
+    actors: int = 1  # how many actors (ids 0..n-1) log images
+
+
+@dataclass
+class Config:
+    run: RunConfig = field(default_factory=RunConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
+    transport: TransportConfig = field(default_factory=TransportConfig)
+    viz: VizConfig = field(default_factory=VizConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    origin = typing.get_origin(tp)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+    elif tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif tp is str:
+        if isinstance(value, str):
+            return value
+    elif origin is tuple:
+        args = typing.get_args(tp)
+        if isinstance(value, (list, tuple)) and len(value) == len(args):
+            return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
+    elif origin is list:
+        (arg,) = typing.get_args(tp)
+        if isinstance(value, (list, tuple)):
+            return [_coerce(v, arg, f"{key}[{i}]") for i, v in enumerate(value)]
+    elif isinstance(tp, types.UnionType):
+        raise TypeError(f"union config types are not supported ({key})")
+    raise ConfigError(f"config key '{key}': expected {getattr(tp, '__name__', tp)}, got {value!r}")
+
+
+def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"config key '{prefix.rstrip('.') or '<root>'}': expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        if key not in names:
+            raise ConfigError(f"unknown config key '{prefix}{key}' (known: {', '.join(sorted(names))})")
+        tp = hints[key]
+        if dataclasses.is_dataclass(tp):
+            kwargs[key] = _build(tp, value, f"{prefix}{key}.")
+        else:
+            kwargs[key] = _coerce(value, tp, f"{prefix}{key}")
+    return cls(**kwargs)
+
+
+def _parse_override(item: str) -> tuple[list[str], Any]:
+    if "=" not in item:
+        raise ConfigError(f"override '{item}' must look like section.key=value")
+    dotted, raw = item.split("=", 1)
+    path = [p for p in dotted.strip().split(".") if p]
+    if not path:
+        raise ConfigError(f"override '{item}' has an empty key")
+    return path, yaml.safe_load(raw) if raw.strip() else ""
+
+
+def _validate(cfg: Config) -> None:
+    choices = {
+        "env.action_space": (cfg.env.action_space, ("xyt", "6dof")),
+        "model.architecture": (cfg.model.architecture, ("asrse3", "fcn")),
+        "model.size": (cfg.model.size, ("paper", "compact")),
+        "agent.algorithm": (cfg.agent.algorithm, ("sdqfd", "dqfd", "adet", "dqn", "bc")),
+        "agent.target": (cfg.agent.target, ("nstep", "1step")),
+        "agent.margin_variant": (cfg.agent.margin_variant, ("paper", "reference")),
+        "learner.device": (cfg.learner.device, ("auto", "cpu", "cuda")),
+        "learner.precision": (cfg.learner.precision, ("auto", "fp32", "bf16")),
+        "transport.mode": (cfg.transport.mode, ("peer", "client", "router")),
+    }
+    for key, (value, allowed) in choices.items():
+        if value not in allowed:
+            raise ConfigError(f"config key '{key}': {value!r} is not one of {', '.join(allowed)}")
+    if cfg.model.architecture == "fcn" and cfg.env.action_space != "xyt":
+        raise ConfigError("config key 'model.architecture': fcn supports only env.action_space=xyt")
+    if not 0.0 <= cfg.replay.expert_fraction <= 1.0:
+        raise ConfigError("config key 'replay.expert_fraction' must lie in [0, 1]")
+    if cfg.model.width <= 0:
+        raise ConfigError("config key 'model.width' must be positive")
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Read a YAML run config (or the defaults when ``path`` is None) and apply ``a.b=c`` overrides."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file '{p}' does not exist")
+        loaded = yaml.safe_load(p.read_text())
+        if loaded is not None and not isinstance(loaded, dict):
+            raise ConfigError(f"config file '{p}' must hold a mapping at the top level")
+        data = loaded or {}
+    for item in overrides or []:
+        keys, value = _parse_override(item)
+        node = data
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override '{item}': '{k}' is not a section")
+        node[keys[-1]] = value
+    cfg = _build(Config, data, "")
+    _validate(cfg)
+    return cfg
+
+
+def config_from_dict(data: dict[str, Any]) -> Config:
+    """Rebuild a config embedded in a checkpoint or dataset header."""
+    cfg = _build(Config, data, "")
+    _validate(cfg)
+    return cfg
