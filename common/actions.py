@@ -138,7 +138,9 @@ class ActionGrid:
             if z is None:
                 raise ValueError("xyt actions need a heuristic z")
             return Pose(float(x), float(y), float(z), theta)
-        return Pose(float(x), float(y), float(self.zs[a[3]]), theta, float(self.phis[a[4]]), float(self.psis[a[5]]))
+        return Pose(
+            float(x), float(y), float(self.zs[a[3]]), theta, float(self.phis[a[4]]), float(self.psis[a[5]])
+        )
 
     def from_pose(self, pose: Pose) -> np.ndarray:
         """Snap a pose onto the grid (θ circularly); the inverse of ``to_pose`` on grid poses."""

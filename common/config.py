@@ -173,7 +173,9 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     elif origin is tuple:
         args = typing.get_args(tp)
         if isinstance(value, (list, tuple)) and len(value) == len(args):
-            return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
+            return tuple(
+                _coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True))
+            )
     elif origin is list:
         (arg,) = typing.get_args(tp)
         if isinstance(value, (list, tuple)):

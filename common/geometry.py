@@ -27,7 +27,9 @@ HALF = CROP // 2
 ROUND_BIAS = 1e-3
 
 
-def euler_zyx(theta: np.ndarray | float, phi: np.ndarray | float = 0.0, psi: np.ndarray | float = 0.0) -> np.ndarray:
+def euler_zyx(
+    theta: np.ndarray | float, phi: np.ndarray | float = 0.0, psi: np.ndarray | float = 0.0
+) -> np.ndarray:
     """Rotation matrices R = Rz(θ)·Ry(φ)·Rx(ψ), shape (..., 3, 3), float64."""
     t, p, s = np.broadcast_arrays(np.asarray(theta, float), np.asarray(phi, float), np.asarray(psi, float))
     ct, st, cp, sp, cs, ss = np.cos(t), np.sin(t), np.cos(p), np.sin(p), np.cos(s), np.sin(s)
@@ -100,14 +102,21 @@ def _bilinear(hm: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
     r0, c0 = r0.astype(np.int64), c0.astype(np.int64)
     bidx = np.arange(b).reshape((b,) + (1,) * (r.ndim - 1))
     out = np.zeros(r.shape, dtype=np.float32)
-    for dr, dc, wgt in ((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc), (1, 0, fr * (1 - fc)), (1, 1, fr * fc)):
+    for dr, dc, wgt in (
+        (0, 0, (1 - fr) * (1 - fc)),
+        (0, 1, (1 - fr) * fc),
+        (1, 0, fr * (1 - fc)),
+        (1, 1, fr * fc),
+    ):
         rr, cc = r0 + dr, c0 + dc
         ok = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
         out += np.where(ok, hm[bidx, np.clip(rr, 0, h - 1), np.clip(cc, 0, w - 1)], 0.0) * wgt
     return out
 
 
-def rotated_crop(hm: np.ndarray, px: np.ndarray | int, py: np.ndarray | int, theta: np.ndarray | float) -> np.ndarray:
+def rotated_crop(
+    hm: np.ndarray, px: np.ndarray | int, py: np.ndarray | int, theta: np.ndarray | float
+) -> np.ndarray:
     """f3 and the x-y-θ in-hand image: the crop in the gripper's θ frame, bilinear; (B, 24, 24) float32."""
     hm, px, py, theta = _batch(hm, px, py, theta)
     u = (np.arange(CROP) - HALF).astype(np.float64)
@@ -134,7 +143,12 @@ def gripper_voxel_indices(rot: np.ndarray) -> np.ndarray:
 def fill_holes(vox: np.ndarray) -> np.ndarray:
     """Turn a voxel on when ≥ 4 of the 2×2×2 block starting at it are on; (B, 24, 24, 24) bool."""
     p = np.pad(vox.astype(np.int8), ((0, 0), (0, 1), (0, 1), (0, 1)))
-    count = sum(p[:, di : di + CROP, dj : dj + CROP, dk : dk + CROP] for di in (0, 1) for dj in (0, 1) for dk in (0, 1))
+    count = sum(
+        p[:, di : di + CROP, dj : dj + CROP, dk : dk + CROP]
+        for di in (0, 1)
+        for dj in (0, 1)
+        for dk in (0, 1)
+    )
     return vox | (count >= 4)
 
 
