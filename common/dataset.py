@@ -336,13 +336,13 @@ def scan_dataset(path: str | Path) -> DatasetScan:
     return scan
 
 
-def dataset_counts(scan: DatasetScan) -> dict[str, int]:
-    """Counts derived from the chunks: transitions, chunks, and the episode tallies the generator recorded."""
+def dataset_counts(chunks: list[ChunkInfo]) -> dict[str, int]:
+    """Counts derived from chunks: transitions, chunks, and the episode tallies their writer recorded."""
     return {
-        "transitions": scan.rows,
-        "chunks": len(scan.chunks),
-        "episodes": sum(int(c.meta.get("episodes", 0)) for c in scan.chunks),
-        "episodes_tried": max((int(c.meta.get("next_episode", 0)) for c in scan.chunks), default=0),
+        "transitions": sum(c.rows for c in chunks),
+        "chunks": len(chunks),
+        "episodes": sum(int(c.meta.get("episodes", 0)) for c in chunks),
+        "episodes_tried": max((int(c.meta.get("next_episode", 0)) for c in chunks), default=0),
     }
 
 
@@ -376,5 +376,5 @@ def read_dataset(path: str | Path) -> tuple[dict[str, Any], TransitionBatch]:
         batch = TransitionBatch(
             **{name: np.zeros(shape, dtype=_DTYPES[name]) for name, shape in empty.items()}
         )
-    header["counts"] = dataset_counts(scan)
+    header["counts"] = dataset_counts(scan.chunks)
     return header, batch
