@@ -1,0 +1,351 @@
+"""The ASRSE3 / FCN agent: batched greedy chain with ε-exploration (acting) and the training update.
+
+Acting (``Policy``, ``greedy_chain``) needs only the networks and encoders, so an actor imports this module
+without the training service. ``Agent`` adds target networks, targets, losses and optimisers:
+
+    agent = Agent(cfg)
+    metrics = agent.update(batch)   # batch: common.transition.TransitionBatch of numpy arrays
+
+Levels: a1 is the flattened pixel px·S + py (FCN: one level θ·S² + px·S + py over all 8·S² values); level
+l ≥ 2 chooses action field l (θ, z, φ, ψ). q_l reads f_l(s, a_1..a_{l−1}) with H as extra channels and
+e(s) from q1; g (holding) selects the pick or place head of every level.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from common.actions import ActionGrid, grid_from_config
+from common.transition import Observation, TransitionBatch, in_hand_channels
+from learner.encoders import LevelEncoder
+from learner.losses import bootstrap, huber_td, imitation_loss, imitation_weight, one_step_targets
+from learner.networks import QNetworks, arch_hash, build_networks
+from learner.optim import autocast, clamp_gradients, make_optimizers, resolve_device, resolve_precision
+
+
+@dataclass
+class ActResult:
+    """Chosen actions and the Q-values behind them (selected head), for execution and visualisation."""
+
+    actions: np.ndarray  # (B, n) int64 grid indices (px, py, θ[, z, φ, ψ])
+    q_values: list[np.ndarray]  # q1: (B, S, S) (FCN: (B, 8, S, S)); q2..q_n: (B, n_l)
+    explored: np.ndarray  # (B,) bool, True where the action is ε-random
+
+
+def select_head(q: torch.Tensor, holding: torch.Tensor) -> torch.Tensor:
+    """(B, 2, N) → (B, N): the pick head where g = 0, the place head where g = 1."""
+    idx = holding.long().view(-1, 1, 1).expand(-1, 1, q.shape[-1])
+    return q.gather(1, idx).squeeze(1)
+
+
+def to_levels(action: torch.Tensor, nets: QNetworks) -> torch.Tensor:
+    """Grid indices (B, n) → per-level indices (B, L)."""
+    s = nets.spec.heightmap_size
+    pixel = action[:, 0] * s + action[:, 1]
+    if nets.spec.architecture == "fcn":
+        return (action[:, 2] * s * s + pixel)[:, None]
+    return torch.cat([pixel[:, None], action[:, 2:]], dim=1)
+
+
+def _level_image(
+    encoder: LevelEncoder, level: int, hm: torch.Tensor, in_hand: torch.Tensor, action: torch.Tensor
+) -> torch.Tensor:
+    """f_level(s, a_1..a_{level−1}) with H appended as extra channels: (B, C + C_h, 24, 24)."""
+    return torch.cat([encoder(level, hm, action), in_hand], dim=1)
+
+
+def evaluate_chain(
+    nets: QNetworks,
+    encoder: LevelEncoder,
+    hm: torch.Tensor,
+    in_hand: torch.Tensor,
+    holding: torch.Tensor,
+    action: torch.Tensor,
+) -> list[torch.Tensor]:
+    """Teacher-forced Q vectors of every level (B, N_l) at the given partial actions (selected head)."""
+    q1, e = nets.q1(hm, in_hand)
+    qs = [select_head(q1, holding)]
+    for level in range(2, len(nets.spec.levels) + 1):
+        q = nets.head(level, _level_image(encoder, level, hm, in_hand, action), e)
+        qs.append(select_head(q, holding))
+    return qs
+
+
+def greedy_chain(
+    nets: QNetworks,
+    encoder: LevelEncoder,
+    hm: torch.Tensor,
+    in_hand: torch.Tensor,
+    holding: torch.Tensor,
+    explore: torch.Tensor | None = None,
+    random_action: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """argmax q1 → argmax q2 → … batched; where ``explore`` is set the level takes ``random_action``'s value
+    instead (and later levels condition on it). Returns grid indices (B, n) and each level's Q (B, N_l)."""
+    b, s = hm.shape[0], nets.spec.heightmap_size
+    n_fields = 3 if nets.spec.action_space == "xyt" else 6
+    q1, e = nets.q1(hm, in_hand)
+    q = select_head(q1, holding)
+    first = q.argmax(dim=1)
+    if explore is not None:
+        first = torch.where(explore, to_levels(random_action, nets)[:, 0], first)
+    action = torch.zeros(b, n_fields, dtype=torch.long, device=hm.device)
+    pixel = first
+    if nets.spec.architecture == "fcn":
+        action[:, 2], pixel = first // (s * s), first % (s * s)
+    action[:, 0], action[:, 1] = pixel // s, pixel % s
+    qs = [q]
+    for level in range(2, len(nets.spec.levels) + 1):
+        q = select_head(nets.head(level, _level_image(encoder, level, hm, in_hand, action), e), holding)
+        choice = q.argmax(dim=1)
+        if explore is not None:
+            choice = torch.where(explore, random_action[:, level], choice)
+        action[:, level] = choice
+        qs.append(q)
+    return action, qs
+
+
+def random_actions(
+    heightmap: np.ndarray, grid: ActionGrid, rng: np.random.Generator, min_height: float
+) -> np.ndarray:
+    """ε-exploration (as the reference): a uniformly random pixel among those higher than ``min_height`` (any
+    pixel when none is), the other fields uniform; (B, n) int64."""
+    b = heightmap.shape[0]
+    flat = heightmap.reshape(b, -1)
+    on_object = flat > min_height
+    scores = np.where(on_object | ~on_object.any(axis=1, keepdims=True), rng.random(flat.shape), -1.0)
+    px, py = grid.unflat_pixel(scores.argmax(axis=1))
+    rest = [rng.integers(0, n, size=b) for n in grid.sizes[2:]]
+    return np.stack([px, py, *rest], axis=1).astype(np.int64)
+
+
+def stack_observations(obs: Observation | Sequence[Observation]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """An observation batch as arrays: one ``Observation`` (unbatched or with a leading batch axis) or a list."""
+    if isinstance(obs, Observation):
+        hm, ih, g = (
+            np.asarray(obs.heightmap, np.float32),
+            np.asarray(obs.in_hand, np.float32),
+            np.asarray(obs.holding),
+        )
+        if hm.ndim == 2:
+            hm, ih, g = hm[None], ih[None], g.reshape(1)
+    else:
+        hm = np.stack([o.heightmap for o in obs]).astype(np.float32)
+        ih = np.stack([o.in_hand for o in obs]).astype(np.float32)
+        g = np.array([o.holding for o in obs])
+    return hm, ih, g.astype(bool)
+
+
+class Policy:
+    """Networks + greedy chain: what an actor needs to act (``act``) and to take new weights."""
+
+    def __init__(self, cfg, device: str | None = None, precision: str | None = None) -> None:  # noqa: ANN001
+        self.cfg = cfg
+        self.grid = grid_from_config(cfg.env)
+        self.device = resolve_device(device or cfg.learner.device)
+        self.amp = resolve_precision(precision or cfg.learner.precision)
+        self.arch = arch_hash(cfg)
+        self.nets = build_networks(cfg).to(self.device)
+        if self.device.type == "cpu" and self.amp is not None:
+            self.nets.use_channels_last()
+        self.encoder = LevelEncoder(self.grid).to(self.device)
+        self.in_hand_channels = in_hand_channels(cfg.env.action_space)
+
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        t = torch.from_numpy(np.ascontiguousarray(array))
+        if self.device.type == "cuda":
+            return t.pin_memory().to(self.device, non_blocking=True)
+        return t
+
+    def _check_obs(self, prefix: str, hm: np.ndarray, ih: np.ndarray, g: np.ndarray) -> None:
+        s, c = self.grid.size, self.in_hand_channels
+        b = hm.shape[0]
+        if hm.shape != (b, s, s):
+            raise ValueError(f"{prefix}heightmap must have shape (B, {s}, {s}), got {hm.shape}")
+        if ih.shape != (b, c, 24, 24):
+            raise ValueError(f"{prefix}in_hand must have shape ({b}, {c}, 24, 24), got {ih.shape}")
+        if g.shape != (b,):
+            raise ValueError(f"{prefix}holding must have shape ({b},), got {g.shape}")
+
+    @torch.inference_mode()
+    def act(
+        self,
+        obs: Observation | Sequence[Observation],
+        epsilon: float = 0.0,
+        rng: np.random.Generator | None = None,
+    ) -> ActResult:
+        """Greedy chain on a batch of observations, each sample ε-random with probability ``epsilon``."""
+        hm, ih, g = stack_observations(obs)
+        self._check_obs("obs.", hm, ih, g)
+        b = hm.shape[0]
+        explored = np.zeros(b, dtype=bool)
+        explore = random = None
+        if epsilon > 0.0:
+            if rng is None:
+                raise ValueError("act: epsilon > 0 needs an rng (numpy Generator)")
+            explored = rng.random(b) < epsilon
+            explore = self._tensor(explored)
+            random = self._tensor(random_actions(hm, self.grid, rng, self.cfg.agent.explore_min_height))
+        with autocast(self.device, self.amp):
+            actions, qs = greedy_chain(
+                self.nets, self.encoder, self._tensor(hm), self._tensor(ih), self._tensor(g), explore, random
+            )
+        s = self.grid.size
+        q_values = [q.float().cpu().numpy() for q in qs]
+        q_values[0] = q_values[0].reshape((b, 8, s, s) if self.nets.spec.architecture == "fcn" else (b, s, s))
+        return ActResult(actions.cpu().numpy(), q_values, explored)
+
+    def weights(self) -> dict[str, np.ndarray]:
+        """The online networks' tensors as contiguous fp32 numpy arrays (for the weights message)."""
+        return {k: v.detach().float().cpu().contiguous().numpy() for k, v in self.nets.state_dict().items()}
+
+    def load_weights(self, tensors: Mapping[str, np.ndarray | torch.Tensor], arch: str | None = None) -> None:
+        """Replace the online weights; ``arch`` (the message's hash), when given, must equal this policy's."""
+        if arch is not None and arch != self.arch:
+            raise ValueError(f"weights arch {arch!r} does not match this policy's architecture {self.arch!r}")
+        own = self.nets.state_dict()
+        missing, unexpected = sorted(set(own) - set(tensors)), sorted(set(tensors) - set(own))
+        if missing or unexpected:
+            raise ValueError(
+                f"weights do not fit the networks: missing {missing[:3]}, unexpected {unexpected[:3]}"
+            )
+        state = {}
+        for k, v in tensors.items():
+            t = torch.as_tensor(v)
+            if tuple(t.shape) != tuple(own[k].shape):
+                raise ValueError(
+                    f"weights tensor '{k}' has shape {tuple(t.shape)}, expected {tuple(own[k].shape)}"
+                )
+            state[k] = t
+        self.nets.load_state_dict(state)
+
+
+class Agent(Policy):
+    """Policy + target networks, TD/imitation losses and Adam per network (METHOD.md §3, §5)."""
+
+    def __init__(self, cfg, device: str | None = None, precision: str | None = None) -> None:  # noqa: ANN001
+        super().__init__(cfg, device, precision)
+        self.target = copy.deepcopy(self.nets).requires_grad_(False)
+        lc, ac = cfg.learner, cfg.agent
+        self.optimizers = make_optimizers(self.nets.nets, lc.lr, lc.weight_decay)
+        n_levels = len(self.nets.spec.levels)
+        self.imitation = [imitation_loss(ac, level) for level in range(1, n_levels + 1)]
+        self.imitation_weight = imitation_weight(ac)
+        self.uses_td = ac.algorithm != "bc"
+        self.step = 0
+
+    def sync_target(self) -> None:
+        """Hard copy of the online networks into the target networks."""
+        self.target.load_state_dict(self.nets.state_dict())
+
+    def _batch_tensors(self, batch: TransitionBatch) -> dict[str, torch.Tensor]:
+        self._check_obs("batch.", batch.heightmap, batch.in_hand, batch.holding)
+        self._check_obs("batch.next_", batch.next_heightmap, batch.next_in_hand, batch.next_holding)
+        b, n = len(batch), len(self.grid.fields)
+        if batch.action.shape != (b, n):
+            raise ValueError(f"batch.action must have shape ({b}, {n}), got {batch.action.shape}")
+        for name in ("reward", "done", "expert"):
+            if getattr(batch, name).shape != (b,):
+                raise ValueError(f"batch.{name} must have shape ({b},), got {getattr(batch, name).shape}")
+        arrays = {
+            "hm": batch.heightmap.astype(np.float32, copy=False),
+            "ih": batch.in_hand.astype(np.float32, copy=False),
+            "g": batch.holding.astype(bool, copy=False),
+            "action": batch.action.astype(np.int64, copy=False),
+            "reward": batch.reward.astype(np.float32, copy=False),
+            "done": batch.done.astype(bool, copy=False),
+            "next_hm": batch.next_heightmap.astype(np.float32, copy=False),
+            "next_ih": batch.next_in_hand.astype(np.float32, copy=False),
+            "next_g": batch.next_holding.astype(bool, copy=False),
+            "expert": batch.expert.astype(bool, copy=False),
+        }
+        return {k: self._tensor(v) for k, v in arrays.items()}
+
+    @torch.no_grad()
+    def _targets(self, t: dict[str, torch.Tensor]) -> list[torch.Tensor]:
+        gamma, n_levels = self.cfg.agent.gamma, len(self.nets.spec.levels)
+        if self.cfg.agent.target == "nstep":
+            _, qs = greedy_chain(self.target, self.encoder, t["next_hm"], t["next_ih"], t["next_g"])
+            return [bootstrap(t["reward"], t["done"], qs[-1].float().amax(dim=1), gamma)] * n_levels
+        inner = []
+        if n_levels > 1:
+            qs = evaluate_chain(self.target, self.encoder, t["hm"], t["ih"], t["g"], t["action"])
+            inner = [q.float().amax(dim=1) for q in qs[1:]]
+        q1_next, _ = self.target.q1(t["next_hm"], t["next_ih"])
+        q1_next_max = select_head(q1_next, t["next_g"]).float().amax(dim=1)
+        return one_step_targets(inner, t["reward"], t["done"], q1_next_max, gamma)
+
+    def update(self, batch: TransitionBatch) -> dict[str, float]:
+        """One gradient step on a batch; returns per-term and per-level losses, TD errors and Q statistics."""
+        t = self._batch_tensors(batch)
+        with autocast(self.device, self.amp):
+            qs = evaluate_chain(self.nets, self.encoder, t["hm"], t["ih"], t["g"], t["action"])
+            targets = self._targets(t) if self.uses_td else None
+        qs = [q.float() for q in qs]
+        levels = to_levels(t["action"], self.nets)
+        metrics: dict[str, torch.Tensor] = {}
+        loss = torch.zeros((), device=self.device)
+        for i, q in enumerate(qs):
+            name = f"q{i + 1}"
+            pred = q.gather(1, levels[:, i : i + 1])[:, 0]
+            metrics[f"q_pred/{name}"] = pred.detach().mean()
+            metrics[f"q_max/{name}"] = q.detach().amax(dim=1).mean()
+            if targets is not None:
+                td = huber_td(pred, targets[i], self.cfg.agent.huber_delta)
+                loss = loss + td
+                metrics[f"loss_td/{name}"] = td.detach()
+                metrics[f"td_error/{name}"] = (targets[i] - pred).detach().abs().mean()
+                metrics[f"target/{name}"] = targets[i].mean()
+            fn = self.imitation[i]
+            if fn is not None:
+                term = fn(q, levels[:, i], t["expert"])
+                loss = loss + self.imitation_weight * term
+                metrics[f"loss_{self.cfg.agent.algorithm}/{name}"] = term.detach()
+        for opt in self.optimizers:
+            opt.zero_grad(set_to_none=True)
+        loss.backward()
+        clamp_gradients(self.nets, self.cfg.learner.grad_clamp)
+        for opt in self.optimizers:
+            opt.step()
+        self.step += 1
+        if self.step % self.cfg.learner.target_update == 0:
+            self.sync_target()
+        metrics["loss"] = loss.detach()
+        if targets is not None:
+            metrics["td_error"] = torch.stack([metrics[f"td_error/q{i + 1}"] for i in range(len(qs))]).mean()
+        names = list(metrics)
+        values = torch.stack([metrics[k].float() for k in names]).cpu().tolist()
+        out = dict(zip(names, values, strict=True))
+        out["step"] = float(self.step)
+        out["expert_fraction"] = float(batch.expert.mean())
+        return out
+
+    def state_dict(self) -> dict:
+        """Networks, targets, optimisers and the step counter (for checkpoints)."""
+        return {
+            "arch": self.arch,
+            "step": self.step,
+            "nets": self.nets.state_dict(),
+            "target": self.target.state_dict(),
+            "optimizers": [opt.state_dict() for opt in self.optimizers],
+        }
+
+    def load_state_dict(self, state: Mapping) -> None:
+        if state.get("arch") != self.arch:
+            raise ValueError(
+                f"checkpoint arch {state.get('arch')!r} does not match this agent's {self.arch!r}"
+            )
+        if len(state["optimizers"]) != len(self.optimizers):
+            raise ValueError(
+                f"checkpoint has {len(state['optimizers'])} optimizers, expected {len(self.optimizers)}"
+            )
+        self.nets.load_state_dict(state["nets"])
+        self.target.load_state_dict(state["target"])
+        for opt, s in zip(self.optimizers, state["optimizers"], strict=True):
+            opt.load_state_dict(s)
+        self.step = int(state["step"])

@@ -1,0 +1,49 @@
+"""Device, precision and optimiser choices of METHOD.md §5 and DESIGN.md §6.
+
+Adam per network with coupled L2 weight decay (torch's ``Adam(weight_decay=…)``) and element-wise gradient
+clamping. Precision ``auto`` means bf16 autocast on both CPU and CUDA (measured ~5× faster than fp32 on this
+CPU class); the Q outputs and every loss stay in fp32.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+from torch import nn
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto`` → CUDA when present, else CPU; ``cuda`` without a GPU is an error."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("learner.device is 'cuda' but no CUDA device is available")
+    if device not in ("cpu", "cuda"):
+        raise ValueError(f"learner.device must be auto, cpu or cuda, got {device!r}")
+    return torch.device(device)
+
+
+def resolve_precision(precision: str) -> torch.dtype | None:
+    """The autocast dtype: bf16 for ``auto``/``bf16``, None (plain fp32) for ``fp32``."""
+    if precision in ("auto", "bf16"):
+        return torch.bfloat16
+    if precision == "fp32":
+        return None
+    raise ValueError(f"learner.precision must be auto, fp32 or bf16, got {precision!r}")
+
+
+def autocast(device: torch.device, dtype: torch.dtype | None) -> contextlib.AbstractContextManager:
+    if dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=dtype)
+
+
+def make_optimizers(nets: nn.ModuleList, lr: float, weight_decay: float) -> list[torch.optim.Adam]:
+    """One Adam per network (q1..q_n), as the reference trains them."""
+    return [torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay) for net in nets]
+
+
+def clamp_gradients(nets: nn.Module, limit: float) -> None:
+    """Clamp every gradient element to [−limit, limit] (the reference's ``param.grad.data.clamp_(-1, 1)``)."""
+    torch.nn.utils.clip_grad_value_(nets.parameters(), limit)
