@@ -72,6 +72,7 @@ class AgentConfig:
     adet_beta_rest: float = 1.0
     adet_weight: float = 0.01
     huber_delta: float = 1.0
+    explore_min_height: float = 0.01  # m; ε-random pixels are drawn among pixels above it (any pixel if none)
 
 
 @dataclass
