@@ -119,6 +119,13 @@ class ActorConfig:
 class ExpertConfig:
     transitions: int = 50_000
     workers: int = 1
+    place_border: float = 0.06  # m, placed objects stay this far inside the workspace border
+    place_clearance: float = 0.081  # m, xy distance of a placed object from every other object
+    place_tries: int = 500  # random floor positions tried before the episode is given up
+    separation: float = 0.072  # m, done when every pair of objects is this far apart (xy)
+    above_xy: float = 0.02  # m, an object is "above" another within this |dx| and |dy|
+    move_tolerance: float = 0.005  # m, a step may move only the handled object further than this
+    place_drop: float = 0.002  # m, 6-DOF places release the object this far above its support
 
 
 @dataclass
