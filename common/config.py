@@ -51,6 +51,21 @@ class EnvConfig:
     perlin_noise: float = 0.0  # amplitude in metres; 0 disables it
     pick_z_offset: float = 0.015
     place_z_offset: float = 0.015
+    # Initial placement and goal structures (ENVIRONMENTS.md §3, §6.1; tasks engineer)
+    scatter_padding: float = 0.045  # border padding of object centres
+    scatter_padding_big: float = 0.06  # the same for bricks and roofs
+    scatter_min_distance: float = 0.072
+    scatter_min_distance_big: float = 0.102  # pairs involving a brick or roof
+    drop_height: float = 0.02
+    goal_base_gap: tuple[float, float] = (0.063, 0.066)  # base centre distance, h2/h3/h4
+    goal_base_gap_im: tuple[float, float] = (0.081, 0.084)  # the same for imdis/imran/imh2/imh3
+    goal_settle_steps: int = 240
+    goal_border_margin: float = 0.02  # a goal structure's footprint stays this far inside the workspace
+    # Ramp boards (ENVIRONMENTS.md §5)
+    ramp_board_size: tuple[float, float, float] = (0.4, 0.2, 0.01)  # along the strip, up the slope, thick
+    ramp_inner_offset: tuple[float, float] = (0.02, 0.10)  # inner edge from the centre line, each side
+    ramp_slope_deg: tuple[float, float] = (0.0, 30.0)
+    ramp_height: tuple[float, float] = (0.0, 0.01)  # inner-edge height
 
 
 @dataclass
