@@ -1,0 +1,85 @@
+"""Env throughput with the deconstruction expert, one process: steps/s, validity, sim steps, wall split.
+
+    python bench/env_throughput.py --tasks 4s h4 --episodes 20 [--action-space xyt] [--seed 0]
+
+Per task: env steps per second of wall time (episode setup included), the valid-episode rate, mean
+simulation steps per PICK and per PLACE, and the share of step time spent in physics, rendering and Python
+(from ``info["timing"]``). Prints a table and writes bench/out/env_throughput_<action space>.json.
+Goals (project issue #2): ≥ 60 steps/s on 4s and h4; validity ≥ 98 % on block tasks, ≥ 90 % random/ramp.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from actor.expert_gen import run_episode
+from common.config import EnvConfig, ExpertConfig
+
+DEFAULT_TASKS = ("2s", "4s", "4h1", "5h1", "h2", "h3", "h4", "imdis", "imran", "imh2", "imh3")
+
+
+def bench_task(task: str, action_space: str, episodes: int, seed: int) -> dict:
+    env_cfg = dataclasses.replace(EnvConfig(), task=task, action_space=action_space)
+    results = [run_episode(task, env_cfg, ExpertConfig(), seed, k) for k in range(episodes)]
+    steps = sum(r.env_steps for r in results)
+    seconds = sum(r.seconds for r in results)
+    timing = Counter()
+    for r in results:
+        timing.update(r.timing)
+    step_time = sum(timing.values()) or 1.0
+    picks = [s for r in results for s in r.sim_steps["pick"]]
+    places = [s for r in results for s in r.sim_steps["place"]]
+    return {
+        "task": task,
+        "action_space": action_space,
+        "episodes": episodes,
+        "valid_rate": sum(r.invalid is None for r in results) / episodes,
+        "env_steps": steps,
+        "steps_per_s": steps / seconds if seconds else 0.0,
+        "sim_steps_per_pick": float(np.mean(picks)) if picks else 0.0,
+        "sim_steps_per_place": float(np.mean(places)) if places else 0.0,
+        "split": {k.removesuffix("_s"): v / step_time for k, v in sorted(timing.items())},
+        "invalid_reasons": dict(Counter(r.invalid for r in results if r.invalid)),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS))
+    ap.add_argument("--action-space", choices=("xyt", "6dof"), default="xyt")
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="bench/out")
+    args = ap.parse_args(argv)
+    rows = []
+    print(f"{'task':<10}{'steps/s':>9}{'valid':>8}{'sim/pick':>10}{'sim/place':>10}  physics/render/python")
+    for task in args.tasks:
+        start = time.perf_counter()
+        row = bench_task(task, args.action_space, args.episodes, args.seed)
+        row["wall_s"] = time.perf_counter() - start
+        rows.append(row)
+        split = "/".join(f"{100 * row['split'].get(k, 0.0):.0f}%" for k in ("physics", "render", "python"))
+        print(
+            f"{task:<10}{row['steps_per_s']:>9.1f}{100 * row['valid_rate']:>7.0f}%"
+            f"{row['sim_steps_per_pick']:>10.0f}{row['sim_steps_per_place']:>10.0f}  {split}"
+            + (f"  invalid: {row['invalid_reasons']}" if row["invalid_reasons"] else "")
+        )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"env_throughput_{args.action_space}.json"
+    meta = {"machine": platform.node(), "processor": platform.processor(), "episodes": args.episodes}
+    path.write_text(json.dumps({"meta": meta, "results": rows}, indent=2))
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
