@@ -1,0 +1,26 @@
+# The README's default run: 2s (two-cube stacking) in the x-y-θ action space with the compact network on
+# CPU, sized so that a newcomer sees the success rate climb within ~10 minutes on a 2-core machine.
+run:
+  name: default
+  out_dir: runs
+env:
+  task: 2s
+  action_space: xyt
+model:
+  architecture: asrse3
+  size: compact
+  width: 0.5
+agent:
+  algorithm: sdqfd
+learner:
+  pretrain_steps: 300
+  weights_every: 25
+  target_update: 100
+  checkpoint_seconds: 60
+  threads: 1
+replay:
+  min_size: 32
+expert:
+  transitions: 2000
+actor:
+  count: 2
