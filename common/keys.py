@@ -1,0 +1,82 @@
+"""Zenoh key expressions of one run (DESIGN.md §3), all under the prefix ``asrse3/<run>/``.
+
+Every role builds its keys through ``Keys(run_name)`` so that a typo in a key cannot split a run in two.
+Actor and role ids become one key chunk each, so they must be plain words (letters, digits, ``_ . -``).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+def check_chunk(value: str, what: str) -> str:
+    """Return ``value`` if it can be one key chunk, else raise ValueError naming ``what``."""
+    if not isinstance(value, str) or not _CHUNK.match(value):
+        raise ValueError(f"{what} must be a non-empty word of letters, digits, '_', '.', '-', got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The key expressions of the run ``run``."""
+
+    run: str
+
+    def __post_init__(self) -> None:
+        check_chunk(self.run, "run name")
+
+    @property
+    def prefix(self) -> str:
+        return f"asrse3/{self.run}"
+
+    def transitions(self, actor: str) -> str:
+        """Where actor ``actor`` publishes its transitions (RELIABLE, BLOCK)."""
+        return f"{self.prefix}/transitions/{check_chunk(actor, 'actor id')}"
+
+    @property
+    def transitions_all(self) -> str:
+        """What the replay subscribes to."""
+        return f"{self.prefix}/transitions/*"
+
+    def acks(self, actor: str) -> str:
+        """Where the replay acknowledges actor ``actor``'s transitions."""
+        return f"{self.prefix}/acks/{check_chunk(actor, 'actor id')}"
+
+    @property
+    def sample(self) -> str:
+        """The replay's queryable: a sample request in, one batch (or a retry) out."""
+        return f"{self.prefix}/sample"
+
+    @property
+    def weights(self) -> str:
+        return f"{self.prefix}/weights"
+
+    @property
+    def weights_latest(self) -> str:
+        return f"{self.prefix}/weights/latest"
+
+    def stats(self, role: str, ident: str | int) -> str:
+        return f"{self.prefix}/stats/{check_chunk(role, 'role')}/{check_chunk(str(ident), 'role id')}"
+
+    @property
+    def stats_all(self) -> str:
+        return f"{self.prefix}/stats/**"
+
+    def alive(self, role: str, ident: str | int) -> str:
+        return f"{self.prefix}/alive/{check_chunk(role, 'role')}/{check_chunk(str(ident), 'role id')}"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.prefix}/alive/**"
+
+    @property
+    def control(self) -> str:
+        return f"{self.prefix}/control"
+
+    @staticmethod
+    def last_chunk(key: str) -> str:
+        """The sender id at the end of a key such as ``asrse3/run/transitions/<actor>``."""
+        return str(key).rsplit("/", 1)[-1]

@@ -1,0 +1,180 @@
+"""Actor-side delivery: a bounded outbox of unacknowledged transitions, resent until the replay acks them.
+
+DESIGN.md §5: at-least-once on the wire, exactly-once in the table. The replay appends an accepted transition
+to its durable log before it acks it and ignores duplicates of (actor, incarnation, seq), so resending is
+always safe.
+
+``Outbox`` is the pure bookkeeping (no I/O, testable alone). ``TransitionSender`` wires it to Zenoh for one
+actor process::
+
+    sender = TransitionSender(session, keys, actor="3", incarnation=k, outbox_size=cfg.actor.outbox_size,
+                              resend_seconds=cfg.actor.resend_seconds)
+    seq = sender.send(transition, episode=e, t=t, policy_version=v)   # blocks only while the outbox is full
+    sender.flush(timeout=10.0)                                        # before exit: wait for all acks
+    sender.close()
+
+The incarnation must change every time the actor process (re)starts (the supervisor passes a new one), so
+the replay can drop the dead incarnation's partial episode.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+
+import zenoh
+
+from common.keys import Keys
+from common.transition import Transition
+from common.transport import DataPublisher, Faults
+from common.wire import WireError, decode_ack, encode_transition
+
+
+class Outbox:
+    """Unacknowledged payloads by sequence number, oldest first, with their last send time."""
+
+    def __init__(self, capacity: int, resend_seconds: float) -> None:
+        if capacity < 1:
+            raise ValueError(f"outbox capacity must be >= 1, got {capacity}")
+        if resend_seconds <= 0:
+            raise ValueError(f"outbox resend_seconds must be > 0, got {resend_seconds}")
+        self.capacity = capacity
+        self.resend_seconds = resend_seconds
+        self._items: OrderedDict[int, tuple[bytes, float]] = OrderedDict()
+        self.resent = 0
+        self.acked = 0
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    @property
+    def full(self) -> bool:
+        return len(self._items) >= self.capacity
+
+    def add(self, seq: int, payload: bytes, now: float) -> None:
+        if self.full:
+            raise ValueError(f"outbox is full ({self.capacity} unacknowledged transitions)")
+        self._items[seq] = (payload, now)
+
+    def ack(self, seqs: list[int]) -> int:
+        """Forget the acknowledged sequence numbers; returns how many were pending."""
+        n = 0
+        for s in seqs:
+            if self._items.pop(int(s), None) is not None:
+                n += 1
+        self.acked += n
+        return n
+
+    def due(self, now: float) -> list[tuple[int, bytes]]:
+        """Payloads unacknowledged for ``resend_seconds``; their send time is reset to ``now``."""
+        out = []
+        for seq, (payload, sent) in self._items.items():
+            if now - sent >= self.resend_seconds:
+                out.append((seq, payload))
+        for seq, payload in out:
+            self._items[seq] = (payload, now)
+        self.resent += len(out)
+        return out
+
+    def pending(self) -> list[int]:
+        return list(self._items)
+
+
+class TransitionSender:
+    """Publishes one actor's transitions with sequence numbers, tracks acks, resends on a timer thread."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        actor: str,
+        incarnation: int,
+        *,
+        outbox_size: int = 1024,
+        resend_seconds: float = 2.0,
+        compress: bool = False,
+        match_timeout: float = 10.0,
+        faults: Faults | None = None,
+    ) -> None:
+        self.actor = actor
+        self.incarnation = int(incarnation)
+        self.compress = compress
+        self.outbox = Outbox(outbox_size, resend_seconds)
+        self.next_seq = 0
+        self.bad_acks = 0
+        self._cond = threading.Condition()
+        self._closed = False
+        self._pub = DataPublisher(session, keys.transitions(actor), faults=faults)
+        self._acks = session.declare_subscriber(keys.acks(actor), self._on_ack)
+        self._pub.wait_matched(match_timeout)
+        self._timer = threading.Thread(target=self._resend_loop, name=f"resend-{actor}", daemon=True)
+        self._timer.start()
+
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        try:
+            ack = decode_ack(sample.payload.to_bytes())
+        except WireError:
+            self.bad_acks += 1
+            return
+        if ack.actor != self.actor or ack.incarnation != self.incarnation:
+            return
+        with self._cond:
+            self.outbox.ack(ack.seqs.tolist())
+            self._cond.notify_all()
+
+    def _resend_loop(self) -> None:
+        period = self.outbox.resend_seconds / 4.0
+        while True:
+            with self._cond:
+                if self._cond.wait_for(lambda: self._closed, timeout=period):
+                    return
+                due = self.outbox.due(time.monotonic())
+            for _, payload in due:
+                self._pub.put(payload)
+
+    def send(
+        self, tr: Transition, *, episode: int, t: int, policy_version: int = 0, timeout: float | None = None
+    ) -> int:
+        """Publish one transition; waits while the outbox is full (the replay is behind). Returns its seq.
+
+        Call it from one thread (the actor loop)."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: not self.outbox.full, timeout=timeout):
+                raise TimeoutError(
+                    f"actor {self.actor}: outbox full for {timeout} s, no acks from the replay"
+                )
+            seq = self.next_seq
+            self.next_seq += 1
+        payload = encode_transition(
+            tr,
+            actor=self.actor,
+            incarnation=self.incarnation,
+            episode=episode,
+            t=t,
+            seq=seq,
+            policy_version=policy_version,
+            compress=self.compress,
+        )
+        with self._cond:
+            self.outbox.add(seq, payload, time.monotonic())
+        self._pub.put(payload)
+        return seq
+
+    @property
+    def unacked(self) -> int:
+        with self._cond:
+            return len(self.outbox)
+
+    def flush(self, timeout: float) -> bool:
+        """Wait until every sent transition is acknowledged (True) or ``timeout`` passes (False)."""
+        with self._cond:
+            return self._cond.wait_for(lambda: len(self.outbox) == 0, timeout=timeout)
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        self._timer.join()
+        self._acks.undeclare()
+        self._pub.close()

@@ -1,0 +1,264 @@
+"""Zenoh session helpers every role uses, and ``asrse3 router`` (DESIGN.md §1, §3).
+
+- ``open_session(transport_cfg)`` opens a session in ``peer``, ``client`` or ``router`` mode with multicast
+  scouting off and explicit endpoints. Peers on one host listen on ``tcp/127.0.0.1:0`` (a free loopback
+  port) unless told otherwise and meet through ``connect`` endpoints plus gossip. Shared memory stays on with
+  the pool raised to ``transport.shm_pool_mb`` (the 16 MiB default is too small for weights).
+- ``DataPublisher``: RELIABLE + BLOCK publisher that waits on ``matching_status`` before its first put (a put
+  right after open is silently lost until the route exists). ``Faults`` is a test hook that drops or
+  duplicates outgoing puts on purpose.
+- ``QueueSubscriber`` / ``QueueQueryable``: callbacks only hand the sample (key, bytes) or the query to a
+  ``queue.Queue``, so a BLOCK sender is never stalled by a slow consumer (a stalled link closes after 5 s).
+- ``LatestSubscriber``: keeps only the newest sample (RingChannel(1)), for weights.
+- ``query_once(session, key, payload, timeout)``: one ``get``, the first reply's bytes (or error payload).
+- ``request_batch(session, keys, spec, batch_size, phase, timeout)``: ask the replay's ``sample`` queryable;
+  returns a ``wire.BatchMessage``, a ``wire.Retry`` (replay not ready, rate limited) or None (no reply).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import random
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from common.keys import Keys
+from common.wire import BatchMessage, Retry, WireSpec, decode_sample_reply, encode_sample_request
+
+log = logging.getLogger(__name__)
+
+LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
+ROUTER_DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
+
+
+def zenoh_config(transport_cfg: Any) -> zenoh.Config:
+    """The zenoh ``Config`` for a ``TransportConfig`` (mode, endpoints, no multicast, shared memory)."""
+    mode = transport_cfg.mode
+    if mode not in ("peer", "client", "router"):
+        raise ValueError(f"transport.mode must be peer, client or router, got {mode!r}")
+    if mode == "client" and not transport_cfg.connect:
+        raise ValueError("transport.connect: client mode needs at least one router endpoint")
+    listen = list(transport_cfg.listen)
+    if not listen and mode != "client":
+        listen = [LOOPBACK_ANY_PORT if mode == "peer" else ROUTER_DEFAULT_LISTEN]
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("connect/endpoints", json.dumps(list(transport_cfg.connect)))
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(bool(transport_cfg.shared_memory)))
+    if transport_cfg.shared_memory:
+        pool = int(transport_cfg.shm_pool_mb) * 1024 * 1024
+        conf.insert_json5("transport/shared_memory/transport_optimization/pool_size", str(pool))
+    return conf
+
+
+def open_session(transport_cfg: Any) -> zenoh.Session:
+    """Open a zenoh session for this process (see the module docstring for the settings)."""
+    return zenoh.open(zenoh_config(transport_cfg))
+
+
+@dataclass
+class Faults:
+    """Test hook: drop or duplicate outgoing puts with the given probabilities (seeded, reproducible)."""
+
+    drop: float = 0.0
+    duplicate: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        self._rng = random.Random(self.seed)
+        self.dropped = 0
+        self.duplicated = 0
+
+    def copies(self) -> int:
+        """How many times the next message goes out: 0 (dropped), 1 or 2 (duplicated)."""
+        r = self._rng.random()
+        if r < self.drop:
+            self.dropped += 1
+            return 0
+        if r < self.drop + self.duplicate:
+            self.duplicated += 1
+            return 2
+        return 1
+
+
+class DataPublisher:
+    """A RELIABLE publisher (BLOCK by default) that waits for a matching subscriber before its first put."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        *,
+        block: bool = True,
+        faults: Faults | None = None,
+    ) -> None:
+        self.key = key
+        self.faults = faults
+        self._pub = session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+
+    @property
+    def matched(self) -> bool:
+        return bool(self._pub.matching_status)
+
+    def wait_matched(self, timeout: float) -> bool:
+        """Wait until a subscriber matches the key (True) or ``timeout`` seconds pass (False)."""
+        deadline = time.monotonic() + timeout
+        while not self._pub.matching_status:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
+    def put(self, payload: bytes) -> None:
+        for _ in range(self.faults.copies() if self.faults else 1):
+            self._pub.put(bytes(payload))
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+
+class QueueSubscriber:
+    """A subscriber whose callback only enqueues ``(key, payload bytes)``; consume with ``get``/``drain``."""
+
+    def __init__(self, session: zenoh.Session, key: str, maxsize: int = 0) -> None:
+        self.queue: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize)
+        self.overflow = 0
+        self._sub = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            self.queue.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
+        except queue.Full:
+            self.overflow += 1
+
+    def get(self, timeout: float | None = None) -> tuple[str, bytes] | None:
+        try:
+            return self.queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def drain(self, limit: int) -> list[tuple[str, bytes]]:
+        """Up to ``limit`` queued samples without waiting."""
+        out = []
+        while len(out) < limit:
+            try:
+                out.append(self.queue.get_nowait())
+            except queue.Empty:
+                break
+        return out
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class LatestSubscriber:
+    """Keeps only the newest sample on ``key`` (RingChannel(1)); ``take`` returns its bytes or None."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+
+    def take(self) -> bytes | None:
+        sample = self._sub.try_recv()
+        return None if sample is None else sample.payload.to_bytes()
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class QueueQueryable:
+    """A queryable whose callback only enqueues the ``zenoh.Query``; reply from any thread with ``reply``."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.key = key
+        self.queue: queue.Queue[zenoh.Query] = queue.Queue()
+        self._q = session.declare_queryable(key, self.queue.put_nowait)
+
+    def get(self, timeout: float | None = None) -> zenoh.Query | None:
+        try:
+            return self.queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    @staticmethod
+    def payload(query: zenoh.Query) -> bytes:
+        return b"" if query.payload is None else query.payload.to_bytes()
+
+    @staticmethod
+    def reply(query: zenoh.Query, payload: bytes) -> None:
+        """Send the reply and finish the query (dropping it tells the asker no more replies come)."""
+        query.reply(query.key_expr, bytes(payload))
+        query.drop()
+
+    def close(self) -> None:
+        self._q.undeclare()
+
+
+def query_once(session: zenoh.Session, key: str, payload: bytes | None, timeout: float) -> bytes | None:
+    """Send one query; the payload of the first reply (ok or error), or None when none came in time."""
+    replies = session.get(key, payload=payload, timeout=timeout)
+    for reply in replies:
+        if reply.ok is not None:
+            return reply.ok.payload.to_bytes()
+        return reply.err.payload.to_bytes()
+    return None
+
+
+def request_batch(
+    session: zenoh.Session, keys: Keys, spec: WireSpec, batch_size: int, phase: str, timeout: float = 5.0
+) -> BatchMessage | Retry | None:
+    """Ask the replay for one batch; None when the replay did not answer within ``timeout``."""
+    data = query_once(session, keys.sample, encode_sample_request(batch_size, phase), timeout)
+    return None if data is None else decode_sample_reply(data, spec)
+
+
+def declare_alive(session: zenoh.Session, keys: Keys, role: str, ident: str | int) -> zenoh.LivelinessToken:
+    """The liveliness token ``alive/<role>/<id>``; it vanishes when the process (session) dies."""
+    return session.liveliness().declare_token(keys.alive(role, ident))
+
+
+def wait_for_stop(stop: threading.Event) -> None:
+    """Set ``stop`` on SIGINT/SIGTERM (main thread only) and wait for it."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    while not stop.wait(0.5):
+        pass
+
+
+def router_main(argv: list[str] | None = None) -> int:
+    """``asrse3 router --listen tcp/0.0.0.0:7447 [--connect E ...]``: a Zenoh router in this process."""
+    from common.config import TransportConfig
+
+    parser = argparse.ArgumentParser(prog="asrse3 router", description="run a Zenoh router in-process")
+    parser.add_argument(
+        "--listen", action="append", default=[], help=f"endpoint (default {ROUTER_DEFAULT_LISTEN})"
+    )
+    parser.add_argument("--connect", action="append", default=[], help="another router's endpoint")
+    parser.add_argument("--no-shm", action="store_true", help="turn shared memory off")
+    args = parser.parse_args(argv)
+    tcfg = TransportConfig(
+        mode="router",
+        listen=args.listen or [ROUTER_DEFAULT_LISTEN],
+        connect=args.connect,
+        shared_memory=not args.no_shm,
+    )
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    session = open_session(tcfg)
+    log.info("zenoh router %s listening on %s", session.zid(), ", ".join(tcfg.listen))
+    stop = threading.Event()
+    wait_for_stop(stop)
+    session.close()
+    return 0
