@@ -1,0 +1,110 @@
+"""The actor's CPU policy: the greedy chain of ``learner.agent`` holding the newest weights it was sent.
+
+An actor acts on one observation at a time with a single torch thread (the host runs many actors side by
+side), in the learner's precision setting (bf16 autocast by default: ~2.7× faster than fp32 for the compact
+net on one thread here). Weights arrive as ``common.wire`` weights messages; ``apply`` checks the checksum
+(in ``decode_weights``) and the architecture hash before touching the networks, so a message from a learner
+configured differently is refused with ``ArchitectureMismatch`` instead of loading garbage.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+
+from common.actions import ActionGrid
+from common.config import Config
+from common.transition import Observation
+from common.wire import Weights, decode_weights
+from learner.agent import ActResult, Policy
+
+POLICIES = ("learned", "random", "expert")
+
+
+class ArchitectureMismatch(ValueError):
+    """A weights message (or checkpoint) was made for networks of another architecture."""
+
+
+def epsilon_at(cfg: Config, episode: int) -> float:
+    """ε of this actor's ``episode``: linear from ``actor.epsilon_start`` to ``epsilon_end`` over
+    ``actor.epsilon_episodes`` episodes of the whole run, which ``actor.count`` actors share (so this actor's
+    episode k stands for run episode k·count)."""
+    ac = cfg.actor
+    if ac.epsilon_episodes <= 0:
+        return ac.epsilon_end
+    frac = min(1.0, episode * max(ac.count, 1) / ac.epsilon_episodes)
+    return ac.epsilon_start + frac * (ac.epsilon_end - ac.epsilon_start)
+
+
+class ActorPolicy:
+    """Greedy chain (ε-greedy) with the newest weights; ``version`` is 0 until weights were applied.
+
+    ``threads`` sets torch's intra-op threads for the whole process (None leaves it alone, for tests that
+    share a process with other torch users).
+    """
+
+    def __init__(self, cfg: Config, threads: int | None = 1) -> None:
+        if threads is not None:
+            torch.set_num_threads(threads)
+        self.cfg = cfg
+        self.policy = Policy(cfg, device="cpu")
+        self.policy.nets.eval().requires_grad_(False)
+        self.version = 0
+        self.step = 0
+
+    @property
+    def arch(self) -> str:
+        return self.policy.arch
+
+    @property
+    def grid(self) -> ActionGrid:
+        return self.policy.grid
+
+    @property
+    def has_weights(self) -> bool:
+        return self.version > 0
+
+    def apply(self, data: bytes) -> bool:
+        """Decode and apply a weights message; False when it is not newer than the weights held.
+
+        Raises ``WireError`` on a corrupt message or checksum and ``ArchitectureMismatch`` on weights of
+        another architecture; the networks are unchanged in both cases.
+        """
+        return self.apply_weights(decode_weights(data))
+
+    def apply_weights(self, weights: Weights) -> bool:
+        """Apply decoded weights; a version not above the current one is skipped (a late ``weights/latest``
+        reply must not roll back weights that arrived by broadcast in the meantime)."""
+        if weights.arch != self.arch:
+            raise ArchitectureMismatch(
+                f"weights version {weights.version} have architecture {weights.arch!r}, but this actor's "
+                f"networks are {self.arch!r} (model {self.cfg.model.architecture}/{self.cfg.model.size}, "
+                f"width {self.cfg.model.width}, action space {self.cfg.env.action_space}): the learner and "
+                "the actor must run with the same model and env config"
+            )
+        if weights.version <= self.version:
+            return False
+        self.load_state(weights.tensors, weights.version, weights.step)
+        return True
+
+    def load_state(
+        self, tensors: Mapping[str, np.ndarray | torch.Tensor], version: int, step: int = 0
+    ) -> None:
+        """Load network tensors (e.g. a checkpoint's online nets) as weights ``version``."""
+        try:
+            with warnings.catch_warnings():
+                # decoded arrays are read-only views of the message; load_state_dict only copies from them
+                warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+                self.policy.load_weights(tensors)
+        except ValueError as exc:
+            raise ArchitectureMismatch(str(exc)) from exc
+        self.version, self.step = int(version), int(step)
+
+    def act(
+        self, obs: Observation, epsilon: float = 0.0, rng: np.random.Generator | None = None
+    ) -> ActResult:
+        """The greedy chain's action for one observation (batch of one), ε-random with probability ε."""
+        return self.policy.act(obs, epsilon, rng)
