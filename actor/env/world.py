@@ -14,6 +14,9 @@ import pybullet as p
 
 from common.config import EnvConfig
 
+# Error reduction of joint constraints (not contacts): 1 lets the gripper's moving anchor track its
+# target exactly instead of lagging ~2 cm behind a fast move.
+CONSTRAINT_ERP = 1.0
 # The tiny renderer maps depth D to 2d − 1 = P[14]/D − P[10], which stays in [−1, 1] only for D ≥ 1 m,
 # so the camera looks from 1.5 m with the near plane at 1 m (heights up to 0.5 m) and far below the floor.
 CAMERA_HEIGHT = 1.5
@@ -41,7 +44,10 @@ class World:
         c = self.client
         p.setGravity(0.0, 0.0, cfg.gravity, physicsClientId=c)
         p.setPhysicsEngineParameter(
-            fixedTimeStep=cfg.time_step, numSolverIterations=cfg.solver_iterations, physicsClientId=c
+            fixedTimeStep=cfg.time_step,
+            numSolverIterations=cfg.solver_iterations,
+            erp=CONSTRAINT_ERP,
+            physicsClientId=c,
         )
         plane_shape = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
         self.plane = p.createMultiBody(0.0, plane_shape, physicsClientId=c)
