@@ -169,17 +169,13 @@ class World:
         return np.maximum(self._cam_z - dist, 0.0).astype(np.float32)
 
     def render_rgb(self, width: int = 640, height: int = 480) -> np.ndarray:
-        """(height, width, 3) uint8 perspective view of the workspace from the front (−x side), above."""
+        """(height, width, 3) uint8 perspective view from beyond x_max, looking back at the workspace, so
+        +y runs to the right and x grows towards the viewer, as in a displayed heightmap."""
         cfg = self.cfg
-        target = [
-            (cfg.workspace_x[0] + cfg.workspace_x[1]) / 2,
-            (cfg.workspace_y[0] + cfg.workspace_y[1]) / 2,
-            0.03,
-        ]
-        view = p.computeViewMatrixFromYawPitchRoll(
-            target, 0.55, -90.0, -40.0, 0.0, 2, physicsClientId=self.client
-        )
-        proj = p.computeProjectionMatrixFOV(45.0, width / height, 0.05, 3.0, physicsClientId=self.client)
+        cx, cy = (cfg.workspace_x[0] + cfg.workspace_x[1]) / 2, (cfg.workspace_y[0] + cfg.workspace_y[1]) / 2
+        eye = [cfg.workspace_x[1] + 0.28, cy, 0.3]
+        view = p.computeViewMatrix(eye, [cx, cy, 0.02], [0.0, 0.0, 1.0], physicsClientId=self.client)
+        proj = p.computeProjectionMatrixFOV(40.0, width / height, 0.05, 3.0, physicsClientId=self.client)
         _, _, rgba, _, _ = p.getCameraImage(
             width,
             height,
