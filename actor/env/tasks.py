@@ -22,7 +22,7 @@ from itertools import combinations
 import numpy as np
 
 from actor.env.objects import MESH_IDS, RANDOM_BRICK_HIGH, RANDOM_BRICK_LOW, SimObject, spawn_object
-from actor.env.predicates import UPRIGHT_MAX_TILT, Scene, centre_pose, reset_centre_pose
+from actor.env.predicates import UPRIGHT_MAX_TILT, Scene, reset_centre_pose
 from actor.env.ramp import STRIP, Ramp, add_ramp, ramp_of, sample_ramp
 from actor.env.world import World
 from common.config import EnvConfig
@@ -196,32 +196,60 @@ def _retry_positions(rng: np.random.Generator, objs: Sequence[SimObject], cfg: E
     return _sample_positions(rng, objs, cfg, **kw)
 
 
-def _start_episode(world: World, spec: TaskSpec, rng: np.random.Generator, cfg: EnvConfig) -> Ramp | None:
-    """Clear the world and, for a ramp task, add this episode's boards."""
+def _start_episode(
+    world: World, spec: TaskSpec, rng: np.random.Generator, cfg: EnvConfig
+) -> tuple[Ramp | None, list[SimObject]]:
+    """Clear the world, add this episode's boards for a ramp task, and spawn the task's objects."""
     world.remove_all_objects()
-    return add_ramp(world, sample_ramp(rng, cfg)) if spec.ramp else None
+    ramp = add_ramp(world, sample_ramp(rng, cfg)) if spec.ramp else None
+    return ramp, _spawn(world, spec, rng, cfg)
+
+
+def _fits_on(ramp: Ramp) -> Callable[[np.ndarray, SimObject], np.ndarray]:
+    return lambda xy, obj: ramp.fits(xy, _footprint(obj))
+
+
+def _scatter_positions(
+    world: World, spec: TaskSpec, rng: np.random.Generator, cfg: EnvConfig
+) -> tuple[Ramp | None, list[SimObject], np.ndarray]:
+    """Objects and their scatter positions; on a ramp task every object must lie wholly on the strip or on
+    one board, and a ramp that leaves no room is redrawn."""
+    for attempt in range(PLACEMENT_TRIES):
+        ramp, objs = _start_episode(world, spec, rng, cfg)
+        if ramp is None:
+            return ramp, objs, _retry_positions(rng, objs, cfg)
+        try:
+            return ramp, objs, _sample_positions(rng, objs, cfg, fits=_fits_on(ramp))
+        except NoRoomError:
+            if attempt == PLACEMENT_TRIES - 1:
+                raise
+    raise AssertionError("unreachable")
 
 
 def scatter(world: World, spec: TaskSpec, rng: np.random.Generator, cfg: EnvConfig) -> list[SimObject]:
-    """A construction episode's initial scene (ENVIRONMENTS.md §3, §5), settled; objects in spec order."""
-    ramp = _start_episode(world, spec, rng, cfg)
-    objs = _spawn(world, spec, rng, cfg)
-    fits = None if ramp is None else (lambda xy, obj: ramp.fits(xy, _footprint(obj)))
-    xy = _retry_positions(rng, objs, cfg, fits=fits)
-    yaws = rng.uniform(0.0, 2 * np.pi, size=len(objs))
-    for obj, q, yaw in zip(objs, xy, yaws, strict=True):
-        lift = obj.half_extents[2] + cfg.drop_height
-        side = STRIP if ramp is None else int(ramp.region(q))
-        if side in (0, 1):
-            z, normal = ramp.surface(q)
-            r = ramp.frame(side) @ euler_zyx(yaw)
-            pos = np.array([q[0], q[1], z]) + lift * normal
-        else:
-            r = euler_zyx(yaw)
-            pos = np.array([q[0], q[1], lift])
-        reset_centre_pose(world.client, obj.body, pos, _quat(r))
-    world.settle(cfg.goal_settle_steps)
-    return objs
+    """A construction episode's initial scene (ENVIRONMENTS.md §3, §5), settled; objects in spec order.
+
+    On the floor objects drop from ``drop_height``; on a board they are set down flat on the slope just
+    above it (LEVEL_GAP), since a 2 cm drop makes the prisms tumble down slopes steeper than 20°. A scene
+    that settles invalid (a random shape rolled off a board out of the workspace) is drawn again.
+    """
+    for _ in range(PLACEMENT_TRIES):
+        ramp, objs, xy = _scatter_positions(world, spec, rng, cfg)
+        yaws = rng.uniform(0.0, 2 * np.pi, size=len(objs))
+        for obj, q, yaw in zip(objs, xy, yaws, strict=True):
+            side = STRIP if ramp is None else int(ramp.region(q))
+            if side in (0, 1):
+                z, normal = ramp.surface(q)
+                r = ramp.frame(side) @ euler_zyx(yaw)
+                pos = np.array([q[0], q[1], z]) + (obj.half_extents[2] + LEVEL_GAP) * normal
+            else:
+                r = euler_zyx(yaw)
+                pos = np.array([q[0], q[1], obj.half_extents[2] + cfg.drop_height])
+            reset_centre_pose(world.client, obj.body, pos, _quat(r))
+        world.settle(cfg.goal_settle_steps)
+        if invalid_reason(world, spec, objs) is None:
+            return objs
+    raise NoRoomError(f"task {spec.name!r}: no valid scatter in {PLACEMENT_TRIES} draws")
 
 
 # -- goal structures --------------------------------------------------------------------------------------
@@ -349,8 +377,7 @@ def build_goal(world: World, spec: TaskSpec, rng: np.random.Generator, cfg: EnvC
     """A deconstruction episode's start (ENVIRONMENTS.md §6.1): the goal structure at a random floor pose
     (on the strip between the boards for ramp tasks), settled; objects in spec order. Physics can spoil the
     structure: the caller checks ``is_success`` and retries with fresh randomness."""
-    ramp = _start_episode(world, spec, rng, cfg)
-    objs = _spawn(world, spec, rng, cfg)
+    ramp, objs = _start_episode(world, spec, rng, cfg)
     layers, rest = _layers(spec, objs)
     single = isinstance(layers[0], _Pair) and not layers[0].right
     gap_range = cfg.goal_base_gap_im if spec.structure.startswith("im") else cfg.goal_base_gap
@@ -449,7 +476,7 @@ def is_success(world: World, spec: TaskSpec, objects: Sequence[SimObject]) -> bo
 
     Roofs and triangles must also be upright, so a tipped roof leaning on the bases never counts.
     """
-    return _SUCCESS[spec.structure](_scene(world, objects), _split(objects))
+    return bool(_SUCCESS[spec.structure](_scene(world, objects), _split(objects)))
 
 
 def invalid_reason(
@@ -473,8 +500,3 @@ def invalid_reason(
             if all(sc.tilt_from(obj, n) >= UPRIGHT_MAX_TILT for n in boards):
                 return f"{obj.kind} tipped over"
     return None
-
-
-def object_centres(world: World, objects: Sequence[SimObject]) -> np.ndarray:
-    """(n, 3) bounding-box centres of ``objects``."""
-    return np.array([centre_pose(world.client, o.body)[0] for o in objects]).reshape(-1, 3)
