@@ -1,0 +1,179 @@
+"""Greedy evaluation of a checkpoint (METHOD.md §5 "separate greedy evaluation"), for ``asrse3 eval``.
+
+    result = evaluate(None, "runs/x/checkpoints/latest.ckpt", task="4h1", episodes=1000, workers=2, seed=0)
+    result["success_rate"], result["ci95"], result["mean_length"], result["failures"]
+
+Episode k runs in a fresh env seeded from (seed, k) with ε = 0, so the result depends only on the
+arguments, not on the number of workers. Workers are spawned processes that load the checkpoint themselves
+(one torch thread each); ``workers=1`` runs in this process, also on one torch thread (restored after). The success interval is Wilson's score
+interval at 95 %, which stays inside [0, 1] and is sensible at rates near 0 or 1, unlike the normal one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import multiprocessing as mp
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from actor.policy import ActorPolicy, ArchitectureMismatch
+from common.config import Config, config_from_dict
+from learner.networks import arch_hash
+
+Z95 = 1.959963984540054
+STEP_CAP = "step cap"
+_EVAL_STREAM = 0xE7A1  # keeps evaluation scenes apart from other (seed, k) derived streams
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial rate; (0, 1) when n = 0."""
+    if n <= 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z / denom * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def eval_seed(seed: int, episode: int) -> int:
+    """The env seed of evaluation episode ``episode``."""
+    return int(np.random.SeedSequence([seed, episode, _EVAL_STREAM]).generate_state(1)[0])
+
+
+def load_checkpoint(path: str | Path) -> tuple[Config, dict[str, torch.Tensor], dict[str, Any]]:
+    """(config, online network tensors, meta {step, arch}) of a learner checkpoint file."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint '{p}' does not exist")
+    try:
+        data = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types on a torn or foreign file
+        raise ValueError(f"checkpoint '{p}' is not readable: {type(exc).__name__}: {exc}") from exc
+    if not isinstance(data, dict) or "config" not in data or "agent" not in data:
+        raise ValueError(f"checkpoint '{p}' lacks the 'config' and 'agent' entries")
+    agent = data["agent"]
+    return (
+        config_from_dict(data["config"]),
+        agent["nets"],
+        {"step": int(agent["step"]), "arch": agent["arch"]},
+    )
+
+
+def run_episode(policy: ActorPolicy, cfg: Config, episode_seed: int) -> dict[str, Any]:
+    """One greedy construction episode: success, length (steps) and the failure reason (None on success)."""
+    from actor.env.env import make
+
+    env = make(cfg.env.task, cfg.env.action_space, seed=episode_seed, config=cfg.env)
+    try:
+        obs, done, info = env.reset(), False, {}
+        while not done:
+            action = policy.act(obs).actions[0]
+            obs, _, done, info = env.step(action)
+        steps = env.steps
+    finally:
+        env.close()
+    success = bool(info.get("success"))
+    reason = None if success else (info.get("invalid_reason") or STEP_CAP)
+    return {"success": success, "length": steps, "reason": reason}
+
+
+def _policy(cfg: Config, checkpoint: str, threads: int | None) -> tuple[ActorPolicy, dict[str, Any]]:
+    _, tensors, meta = load_checkpoint(checkpoint)
+    policy = ActorPolicy(cfg, threads=threads)
+    policy.load_state(tensors, version=meta["step"], step=meta["step"])
+    return policy, meta
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(cfg_dict: dict[str, Any], checkpoint: str) -> None:
+    cfg = config_from_dict(cfg_dict)
+    _WORKER["cfg"] = cfg
+    _WORKER["policy"], _ = _policy(cfg, checkpoint, threads=1)
+
+
+def _worker_episode(job: tuple[int, int]) -> tuple[int, dict[str, Any]]:
+    k, env_seed = job
+    return k, run_episode(_WORKER["policy"], _WORKER["cfg"], env_seed)
+
+
+def evaluate(
+    cfg: Config | None,
+    checkpoint_path: str | Path,
+    task: str | None = None,
+    episodes: int = 100,
+    workers: int = 1,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Greedy success rate of a checkpoint on ``task`` (default: the config's), with a 95 % Wilson interval,
+    mean episode length and the failure reasons counted. ``cfg`` None uses the checkpoint's own config."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    checkpoint = str(checkpoint_path)
+    ck_cfg, _, meta = load_checkpoint(checkpoint)
+    cfg = cfg or ck_cfg
+    if task is not None:
+        from actor.env.tasks import get_task
+
+        get_task(task)
+        cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, task=task))
+    if arch_hash(cfg) != meta["arch"]:
+        raise ArchitectureMismatch(
+            f"checkpoint '{checkpoint}' holds architecture {meta['arch']!r}, the eval config builds "
+            f"{arch_hash(cfg)!r}: evaluate with the checkpoint's model and env.action_space"
+        )
+    jobs = [(k, eval_seed(seed, k)) for k in range(episodes)]
+    start = time.monotonic()
+    if workers == 1:
+        threads = torch.get_num_threads()
+        try:
+            policy, _ = _policy(cfg, checkpoint, threads=1)
+            results = [run_episode(policy, cfg, s) for _, s in jobs]
+        finally:
+            torch.set_num_threads(threads)
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(min(workers, episodes), _init_worker, (cfg.to_dict(), checkpoint)) as pool:
+            results = [r for _, r in sorted(pool.imap_unordered(_worker_episode, jobs))]
+    seconds = time.monotonic() - start
+    successes = sum(r["success"] for r in results)
+    lengths = np.array([r["length"] for r in results], dtype=np.float64)
+    lo, hi = wilson_interval(successes, episodes)
+    return {
+        "checkpoint": checkpoint,
+        "step": meta["step"],
+        "task": cfg.env.task,
+        "action_space": cfg.env.action_space,
+        "episodes": episodes,
+        "successes": successes,
+        "success_rate": successes / episodes,
+        "ci95": [lo, hi],
+        "mean_length": float(lengths.mean()),
+        "failures": dict(Counter(r["reason"] for r in results if r["reason"] is not None)),
+        "seed": seed,
+        "workers": workers,
+        "seconds": seconds,
+        "steps_per_s": float(lengths.sum() / max(seconds, 1e-9)),
+    }
+
+
+def format_result(result: dict[str, Any]) -> str:
+    """One readable paragraph of an ``evaluate`` result."""
+    lo, hi = result["ci95"]
+    failures = ", ".join(f"{k}: {v}" for k, v in sorted(result["failures"].items())) or "none"
+    return (
+        f"{result['task']} ({result['action_space']}), checkpoint step {result['step']}: success "
+        f"{result['success_rate']:.3f} [95 % CI {lo:.3f}–{hi:.3f}] over {result['episodes']} episodes, "
+        f"mean length {result['mean_length']:.2f} steps\nfailures: {failures}\n"
+        f"{result['seconds']:.1f} s, {result['steps_per_s']:.1f} env steps/s with {result['workers']} worker(s)"
+    )

@@ -1,0 +1,85 @@
+"""Greedy evaluation of a checkpoint: Wilson interval, a real tiny checkpoint, workers, CLI, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from actor.cli import eval_main
+from actor.evaluate import evaluate, load_checkpoint, wilson_interval
+from actor.policy import ArchitectureMismatch
+from common.config import load_config
+from learner.agent import Agent
+
+TINY = ["model.width=0.125", "learner.device=cpu", "env.task=2s"]
+
+
+@pytest.fixture(autouse=True)
+def _keep_torch_threads():
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    cfg = load_config(None, TINY)
+    torch.manual_seed(0)
+    agent = Agent(cfg)
+    agent.step = 7
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.ckpt"
+    torch.save({"config": cfg.to_dict(), "agent": agent.state_dict()}, path)
+    return path
+
+
+def test_wilson_interval_known_values():
+    lo, hi = wilson_interval(8, 10)
+    assert lo == pytest.approx(0.4902, abs=1e-4) and hi == pytest.approx(0.9433, abs=1e-4)
+    assert wilson_interval(0, 20)[0] == 0.0 and 0.0 < wilson_interval(0, 20)[1] < 0.2
+    assert wilson_interval(20, 20)[1] == 1.0 and 0.8 < wilson_interval(20, 20)[0] < 1.0
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def _check_result(result: dict, episodes: int) -> None:
+    assert result["episodes"] == episodes and result["task"] == "2s" and result["step"] == 7
+    assert 0 <= result["successes"] <= episodes
+    assert result["success_rate"] == result["successes"] / episodes
+    lo, hi = result["ci95"]
+    assert 0.0 <= lo <= result["success_rate"] <= hi <= 1.0
+    assert 1.0 <= result["mean_length"] <= 10.0
+    assert sum(result["failures"].values()) == episodes - result["successes"]
+
+
+def test_evaluate_tiny_checkpoint_is_well_formed_and_independent_of_workers(checkpoint):
+    one = evaluate(None, checkpoint, "2s", episodes=4, workers=1, seed=3)
+    _check_result(one, 4)
+    two = evaluate(None, checkpoint, "2s", episodes=4, workers=2, seed=3)
+    _check_result(two, 4)
+    assert (one["successes"], one["mean_length"], one["failures"]) == (
+        two["successes"],
+        two["mean_length"],
+        two["failures"],
+    )
+
+
+def test_eval_cli_prints_json(checkpoint, capsys):
+    assert eval_main(["--checkpoint", str(checkpoint), "--episodes", "2", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    _check_result(result, 2)
+
+
+def test_eval_refuses_bad_input(checkpoint, tmp_path, capsys):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        evaluate(None, tmp_path / "missing.ckpt")
+    torn = tmp_path / "torn.ckpt"
+    torn.write_bytes(checkpoint.read_bytes()[:100])
+    with pytest.raises(ValueError, match="not readable"):
+        load_checkpoint(torn)
+    with pytest.raises(ValueError, match="unknown task"):
+        evaluate(None, checkpoint, "7s", episodes=1)
+    with pytest.raises(ArchitectureMismatch, match="architecture"):
+        evaluate(load_config(None, ["model.width=0.25"]), checkpoint, episodes=1)
+    assert eval_main(["--checkpoint", str(tmp_path / "missing.ckpt")]) == 2
+    assert "does not exist" in capsys.readouterr().err
