@@ -59,7 +59,7 @@ class EnvConfig:
     drop_height: float = 0.02
     goal_base_gap: tuple[float, float] = (0.063, 0.066)  # base centre distance, h2/h3/h4
     goal_base_gap_im: tuple[float, float] = (0.081, 0.084)  # the same for imdis/imran/imh2/imh3
-    goal_settle_steps: int = 240
+    reset_settle_steps: int = 240  # cap on settling a freshly built scene (scatter or goal structure)
     goal_border_margin: float = 0.02  # a goal structure's footprint stays this far inside the workspace
     # Ramp boards (ENVIRONMENTS.md §5)
     ramp_board_size: tuple[float, float, float] = (0.4, 0.2, 0.01)  # along the strip, up the slope, thick

@@ -246,7 +246,7 @@ def scatter(world: World, spec: TaskSpec, rng: np.random.Generator, cfg: EnvConf
                 r = euler_zyx(yaw)
                 pos = np.array([q[0], q[1], obj.half_extents[2] + cfg.drop_height])
             reset_centre_pose(world.client, obj.body, pos, _quat(r))
-        world.settle(cfg.goal_settle_steps)
+        world.settle(cfg.reset_settle_steps)
         if invalid_reason(world, spec, objs) is None:
             return objs
     raise NoRoomError(f"task {spec.name!r}: no valid scatter in {PLACEMENT_TRIES} draws")
@@ -390,7 +390,7 @@ def build_goal(world: World, spec: TaskSpec, rng: np.random.Generator, cfg: EnvC
         xy = _retry_positions(rng, rest, cfg, taken=taken)
         for obj, q, yaw_i in zip(rest, xy, rng.uniform(0.0, 2 * np.pi, size=len(rest)), strict=True):
             _put(world, obj, q, 0.0, float(yaw_i))
-    world.settle(cfg.goal_settle_steps)
+    world.settle(cfg.reset_settle_steps)
     return objs
 
 
