@@ -1,0 +1,112 @@
+"""In-process pretraining on an expert dataset (``asrse3 pretrain``; METHOD.md §5).
+
+Expert-only batches drawn uniformly (``ExpertBatches``: batch k depends only on (run.seed, k)), one
+``Agent.update`` per batch, a progress line, atomic checkpoints every ``learner.checkpoint_seconds`` and at
+the end. Resuming from the checkpoint restores the networks, targets, optimisers, step counter and torch RNG,
+and the batch stream continues at the saved step, so N straight steps and N/2 + resume + N/2 end with
+identical parameters.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from common.config import Config
+from common.progress import Progress
+from learner.agent import Agent
+from learner.batches import ExpertBatches, load_expert
+from learner.checkpoint import CheckpointError, load_checkpoint, restore_rng, save_checkpoint
+
+PROGRESS_TERMS = ("loss", "td_error")
+
+
+def _progress_fields(metrics: dict[str, float]) -> dict[str, float]:
+    out = {k: metrics[k] for k in PROGRESS_TERMS if k in metrics}
+    out |= {k.replace("loss_", ""): v for k, v in metrics.items() if k.startswith("loss_")}
+    return out
+
+
+def configure_threads(cfg: Config) -> None:
+    if cfg.learner.threads > 0:
+        torch.set_num_threads(cfg.learner.threads)
+
+
+def pretrain(
+    cfg: Config,
+    expert: str | Path,
+    steps: int,
+    out: str | Path,
+    resume: bool = False,
+    stop: threading.Event | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train ``steps`` gradient steps in total (counting those already in a resumed checkpoint) and write
+    the checkpoint ``out``. Returns a summary (steps, steps/s, last metrics, interrupted)."""
+    if steps < 0:
+        raise ValueError(f"--steps must be >= 0, got {steps}")
+    configure_threads(cfg)
+    header, data = load_expert(expert)
+    if header["action_space"] != cfg.env.action_space:
+        raise ValueError(
+            f"expert dataset '{expert}' is for action space {header['action_space']!r}, "
+            f"the config says env.action_space={cfg.env.action_space!r}"
+        )
+    agent = Agent(cfg)
+    out = Path(out)
+    dataset_id = {"expert_rows": len(data), "expert_task": header["task"]}
+    if resume:
+        ckpt = load_checkpoint(out, cfg, agent.device)
+        if ckpt.extra.get("expert_rows") not in (None, len(data)):
+            raise CheckpointError(
+                f"checkpoint '{out}' was trained on {ckpt.extra['expert_rows']} expert transitions, "
+                f"'{expert}' holds {len(data)}: resuming would not continue the same run"
+            )
+        agent.load_state_dict(ckpt.agent)
+        restore_rng(ckpt.rng)
+    start = agent.step
+    source = ExpertBatches(data, cfg.learner.batch_size, cfg.run.seed)
+    prefetcher = source.prefetch(start, max(cfg.learner.prefetch, 1))
+    bar = Progress("pretrain", steps, "steps") if progress else None
+    stop = stop or threading.Event()
+    metrics: dict[str, float] = {}
+    t0 = last_ckpt = time.monotonic()
+
+    def checkpoint() -> None:
+        save_checkpoint(out, cfg, agent.state_dict(), {"step": agent.step, "phase": "pretrain"}, dataset_id)
+
+    try:
+        while agent.step < steps and not stop.is_set():
+            item = prefetcher.get(timeout=0.5)
+            if item is None:
+                continue
+            k, batch = item
+            assert k == agent.step, (k, agent.step)
+            metrics = agent.update(batch)
+            if bar is not None:
+                bar.update(agent.step, **_progress_fields(metrics))
+            if time.monotonic() - last_ckpt >= cfg.learner.checkpoint_seconds:
+                checkpoint()
+                last_ckpt = time.monotonic()
+    finally:
+        prefetcher.close()
+    checkpoint()
+    elapsed = time.monotonic() - t0
+    if bar is not None:
+        bar.update(agent.step, force=True, **_progress_fields(metrics))
+        bar.close()
+    done = agent.step - start
+    return {
+        "checkpoint": str(out),
+        "step": agent.step,
+        "steps_run": done,
+        "seconds": elapsed,
+        "steps_per_s": done / elapsed if elapsed > 0 else 0.0,
+        "expert_transitions": len(data),
+        "metrics": metrics,
+        "interrupted": agent.step < steps,
+    }
