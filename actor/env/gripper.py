@@ -24,12 +24,12 @@ from common.config import EnvConfig
 from common.geometry import euler_zyx, quaternion_from_matrix
 
 FINGER_HALF = (0.01, 0.005, 0.025)  # width (gripper x), thickness (y, the closing axis), length (z)
-FINGER_TIP = 0.01  # m, finger tips below the tool point
+FINGER_TIP = 0.0  # m, finger tips below the tool point (the reference: tool point = tips)
 PALM_HALF = (0.012, 0.06, 0.01)
 PALM_MASS, FINGER_MASS = 0.5, 0.05
 PARK = (0.5, 1.5, 0.5)  # far outside the workspace and both cameras
 STALL_FRACTION = 0.1  # closing ends when both fingers move slower than this fraction of finger_speed
-RELEASE_CLEARANCE = 0.008  # m each finger opens before the gripper is pulled away
+RELEASE_CLEARANCE = 0.008  # m each finger opens on release, before the gripper is pulled away
 NORMAL_ALIGNMENT = 0.7  # |contact normal · closing axis| for a finger contact to count as a grip
 TOP_DOWN = np.diag([1.0, -1.0, -1.0])
 
@@ -223,15 +223,14 @@ class Gripper:
         pre = goal - cfg.approach_distance * rot[:, 2]
         self.teleport(pre, quat)
         steps = self._move(pre, goal, quat, cfg.approach_steps, stop_on_contact=True)
+        # Release: the jaws spring open instantly (kinematic), so the squeeze's contact penetration cannot
+        # kick the object sideways as a simulated opening does.
         p.removeConstraint(self._grasp, physicsClientId=c)
         self._grasp, self.holding, self._held_rel = None, None, None
-        self._set_fingers(cfg.finger_speed)
-        clear = np.minimum(self._finger_positions() + RELEASE_CLEARANCE, cfg.gripper_open_width / 2 - 1e-4)
-        for _ in range(cfg.open_steps):
-            self.world.step()
-            steps += 1
-            if np.all(self._finger_positions() >= clear):
-                break
+        q = np.minimum(self._finger_positions() + RELEASE_CLEARANCE, cfg.gripper_open_width / 2)
+        for j in (0, 1):
+            p.resetJointState(self.body, j, float(q[j]), 0.0, physicsClientId=c)
+        self._set_fingers(0.0)
         self.park()
         return steps
 
