@@ -326,7 +326,8 @@ class Agent(Policy):
         return out
 
     def state_dict(self) -> dict:
-        """Networks, targets, optimisers and the step counter (for checkpoints)."""
+        """Networks, targets, optimisers and the step counter (for checkpoints); like torch's, the tensors share
+        storage with the live ones, so serialise (or copy) before training on."""
         return {
             "arch": self.arch,
             "step": self.step,
@@ -336,6 +337,7 @@ class Agent(Policy):
         }
 
     def load_state_dict(self, state: Mapping) -> None:
+        """Restore a ``state_dict``; refuses one of another architecture."""
         if state.get("arch") != self.arch:
             raise ValueError(
                 f"checkpoint arch {state.get('arch')!r} does not match this agent's {self.arch!r}"
@@ -347,5 +349,5 @@ class Agent(Policy):
         self.nets.load_state_dict(state["nets"])
         self.target.load_state_dict(state["target"])
         for opt, s in zip(self.optimizers, state["optimizers"], strict=True):
-            opt.load_state_dict(s)
+            opt.load_state_dict(copy.deepcopy(s))  # torch would alias same-device moment tensors
         self.step = int(state["step"])
