@@ -51,6 +51,15 @@ class EnvConfig:
     perlin_noise: float = 0.0  # amplitude in metres; 0 disables it
     pick_z_offset: float = 0.015
     place_z_offset: float = 0.015
+    # Floating gripper (ENVIRONMENTS.md §2; env-core engineer)
+    gripper_open_width: float = 0.065  # m between the open jaws (random shapes are up to 4.9 cm wide)
+    approach_distance: float = 0.1  # m from the pre-pose to the pose, along the approach axis
+    approach_steps: int = 30  # simulated approach / descent, decelerating to the pose
+    close_steps: int = 25  # cap; closing ends early when the fingers stall
+    lift_steps: int = 20
+    finger_speed: float = 0.5  # m/s per finger
+    grip_force: float = 5.0  # N per finger
+    gripper_max_force: float = 500.0  # N of the constraints that move the gripper and hold the grasp
     # Initial placement and goal structures (ENVIRONMENTS.md §3, §6.1; tasks engineer)
     scatter_padding: float = 0.045  # border padding of object centres
     scatter_padding_big: float = 0.06  # the same for bricks and roofs
@@ -136,7 +145,9 @@ class ExpertConfig:
     workers: int = 1
     place_border: float = 0.06  # m, placed objects stay this far inside the workspace border
     place_clearance: float = 0.081  # m, xy distance of a placed object from every other object
-    place_tries: int = 500  # random floor positions tried before the episode is given up
+    place_clearance_min: float = 0.075  # m, the same when no spot has place_clearance (crowded floors)
+    place_tries: int = 500  # random floor positions drawn per PLACE (none free: the episode is dropped)
+    place_lookahead: int = 32  # free spots checked for leaving room for the objects still to place
     separation: float = 0.072  # m, done when every pair of objects is this far apart (xy)
     above_xy: float = 0.02  # m, an object is "above" another within this |dx| and |dy|
     move_tolerance: float = 0.005  # m, a step may move only the handled object further than this

@@ -1,0 +1,247 @@
+"""Expert demonstrations by deconstruction (ENVIRONMENTS.md §6): take the goal apart, then play it backwards.
+
+No construction planner per task: the env builds the task's goal structure, a generic policy removes the
+highest free object and puts it on free floor until the scene is scattered, and the episode reversed is a
+construction episode ending in the goal. Every expert pose is snapped to the action grid and executed with
+``env.step``, so each stored action is exactly one the agent can choose. All randomness comes from
+``env.rng``.
+
+Reversal (§6.5): deconstruction step j (D_j → D_{j+1}, action a_j) becomes the construction transition
+(s = D_{j+1}, a = a_j, s' = D_j, r = 1 iff j = 0, done iff j = 0); a deconstruction PICK at a pose is a
+construction PLACE there and vice versa. In-hand images follow the construction episode: the state before
+a deconstruction PLACE is, in construction, the state after a PICK at the place pose, so its in-hand image
+is ``env.in_hand_image(post-place heightmap, place action)``; states without a held object get zeros.
+``step_left`` counts the construction steps that remain after the transition (0 on the goal-reaching one),
+so an expert transition's return is γ^step_left.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pybullet as p
+
+from actor.env.objects import grasp_yaw
+from common.actions import Pose
+from common.config import ExpertConfig
+from common.transition import Observation, Transition, TransitionBatch
+
+
+@dataclass
+class DeconstructionStep:
+    """One executed expert step: D_j, a_j, D_{j+1}, and the in-hand image recorded for reversal."""
+
+    obs: Observation
+    action: np.ndarray
+    primitive: str  # "pick" or "place"
+    next_obs: Observation
+    recorded_in_hand: np.ndarray
+    info: dict[str, Any]
+
+
+@dataclass
+class Deconstruction:
+    """A whole deconstruction episode; ``invalid`` says why it cannot be used (None when it can)."""
+
+    steps: list[DeconstructionStep] = field(default_factory=list)
+    invalid: str | None = None
+    n_objects: int = 0
+
+
+def _positions(env: Any) -> np.ndarray:
+    return np.array([pos for pos, _ in env.object_poses()], dtype=np.float64).reshape(-1, 3)
+
+
+def _pairwise_xy(pos: np.ndarray) -> np.ndarray:
+    d = np.linalg.norm(pos[:, None, :2] - pos[None, :, :2], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    return d
+
+
+def separated(pos: np.ndarray, distance: float) -> bool:
+    """Whether every pair of objects is at least ``distance`` apart in x-y (the scattered end state)."""
+    return len(pos) < 2 or bool(_pairwise_xy(pos).min() >= distance)
+
+
+def tilt_for_normal(normal: np.ndarray, theta: float) -> tuple[float, float]:
+    """(φ, ψ) that point the gripper's approach axis along −normal at yaw θ (R·e_z = normal)."""
+    c, s = np.cos(theta), np.sin(theta)
+    m = np.array([c * normal[0] + s * normal[1], -s * normal[0] + c * normal[1], normal[2]])  # Rz(−θ)·n
+    psi = float(np.arcsin(np.clip(-m[1], -1.0, 1.0)))
+    phi = float(np.arctan2(m[0], m[2]))
+    return phi, psi
+
+
+def pick_target(env: Any, cfg: ExpertConfig) -> int:
+    """Index of the object to remove next: the highest one still in the structure with nothing above it.
+
+    "In the structure" = closer than ``cfg.separation`` to some other object (objects already put on free
+    floor are not picked again); "above" = higher centre within ``cfg.above_xy`` in both x and y.
+    """
+    pos = _positions(env)
+    in_structure = _pairwise_xy(pos).min(axis=1) < cfg.separation
+    d = np.abs(pos[:, None, :2] - pos[None, :, :2])
+    above = (d[..., 0] < cfg.above_xy) & (d[..., 1] < cfg.above_xy) & (pos[None, :, 2] > pos[:, None, 2])
+    free = in_structure & ~above.any(axis=1)
+    candidates = free if free.any() else in_structure
+    z = np.where(candidates, pos[:, 2], -np.inf)
+    return int(np.argmax(z))
+
+
+def pick_action(env: Any, target: int, heightmap: np.ndarray) -> np.ndarray:
+    """Grid action that grasps object ``target`` at its centre, jaws across its narrow side."""
+    client = env.world.client
+    obj = env.objects[target]
+    pos, quat = env.object_poses()[target]
+    theta = grasp_yaw(client, obj)
+    if env.grid.action_space == "xyt":
+        return env.grid.from_pose(Pose(float(pos[0]), float(pos[1]), 0.0, theta))
+    px, py = env.grid.xy_to_pixel(pos[0], pos[1])
+    z = env.heuristic_z(heightmap, int(px), int(py), "pick")
+    up = np.asarray(p.getMatrixFromQuaternion(quat)).reshape(3, 3)[:, 2]
+    phi, psi = tilt_for_normal(up if up[2] > 0 else -up, theta)
+    return env.grid.from_pose(Pose(float(pos[0]), float(pos[1]), float(z), theta, phi, psi))
+
+
+def _packable(near: np.ndarray, alive: np.ndarray, limit: int) -> int:
+    """How many of the ``alive`` spots a greedy packing fills (up to ``limit``), ``near`` = too close."""
+    alive, count = alive.copy(), 0
+    while count < limit and alive.any():
+        idx = np.nonzero(alive)[0]
+        k = idx[np.argmin(near[np.ix_(idx, idx)].sum(axis=1))]
+        alive &= ~near[k]
+        count += 1
+    return count
+
+
+def _roomy_spot(near: np.ndarray, need: int, tries: int) -> int:
+    """The first free spot (in random order) after which ``need`` more objects still fit.
+
+    Random sequential placement jams before 5–6 objects fit the free floor (h4, 5h1); checking that the
+    rest still fits keeps placements random while avoiding that. Falls back to the spot that leaves the
+    most free floor when none of the first ``tries`` does.
+    """
+    for k in range(min(tries, len(near))):
+        if _packable(near, ~near[k], need) >= need:
+            return k
+    return int(np.argmax((~near).sum(axis=1)))
+
+
+def place_action(env: Any, cfg: ExpertConfig, held: int, hang: float) -> np.ndarray | None:
+    """Grid action that puts the held object on free floor, or None when no free spot was found.
+
+    Free floor: ``cfg.place_border`` inside the workspace, ``cfg.place_clearance`` from every other object,
+    wholly on the strip or on one board for a ramp task; on a board the gripper is tilted to the board plane
+    (6-DOF only). ``hang`` = how far below the gripper point the held object's bottom hangs (6-DOF z).
+    """
+    e = env.cfg
+    pos = np.delete(_positions(env), held, axis=0)
+    lo = np.array([e.workspace_x[0], e.workspace_y[0]]) + cfg.place_border
+    hi = np.array([e.workspace_x[1], e.workspace_y[1]]) - cfg.place_border
+    xy = env.rng.uniform(lo, hi, size=(cfg.place_tries, 2))
+    gap = np.linalg.norm(xy[:, None, :] - pos[None, :, :2], axis=-1).min(axis=1) if len(pos) else np.inf
+    fits = np.ones(len(xy), dtype=bool)
+    ramp = env.ramp
+    if ramp is not None:
+        fits = ramp.fits(xy, max(env.objects[held].half_extents[:2]))
+    ok = fits & (gap >= cfg.place_clearance)
+    if not ok.any():  # a crowded floor (h4): settle for less room, still more than the done separation
+        ok = fits & (gap >= cfg.place_clearance_min)
+    if not ok.any():
+        return None
+    free = xy[ok]
+    near = np.linalg.norm(free[:, None] - free[None], axis=-1) < cfg.place_clearance
+    need = max(int((_pairwise_xy(pos).min(axis=1) < cfg.separation).sum()) - 1, 0)  # objects still to move
+    k = _roomy_spot(near, need, cfg.place_lookahead)
+    x, y, theta = float(free[k, 0]), float(free[k, 1]), float(env.rng.uniform(0.0, np.pi))
+    if env.grid.action_space == "xyt":
+        return env.grid.from_pose(Pose(x, y, 0.0, theta))
+    height, normal = (0.0, np.array([0.0, 0.0, 1.0])) if ramp is None else ramp.surface(free[k])
+    phi, psi = tilt_for_normal(normal, theta)
+    # Too low a z is harmless: the descent stops on contact.
+    z = float(height) + hang * float(normal[2]) + cfg.place_drop
+    return env.grid.from_pose(Pose(x, y, z, theta, phi, psi))
+
+
+def deconstruct(env: Any, cfg: ExpertConfig) -> Deconstruction:
+    """Run one deconstruction episode from ``env.reset_goal()`` and check it against §6.3–6.4."""
+    obs = env.reset_goal()
+    n = len(env.objects)
+    episode = Deconstruction(n_objects=n)
+    zeros = np.zeros_like(obs.in_hand)
+    target, hang = -1, 0.0
+    while True:
+        before = _positions(env)
+        if env.holding is None:
+            target = pick_target(env, cfg)
+            action, primitive = pick_action(env, target, obs.heightmap), "pick"
+            bottom = p.getAABB(env.objects[target].body, physicsClientId=env.world.client)[0][2]
+        else:
+            action, primitive = place_action(env, cfg, target, hang), "place"
+            if action is None:
+                episode.invalid = "no free floor to place on"
+                return episode
+        next_obs, _, done, info = env.step(action)
+        if primitive == "pick" and env.grid.action_space == "6dof":
+            hang = float(env.grid.zs[action[3]]) - bottom
+        recorded = env.in_hand_image(next_obs.heightmap, action) if primitive == "place" else zeros
+        episode.steps.append(DeconstructionStep(obs, action, primitive, next_obs, recorded, info))
+        obs = next_obs
+        moved = np.linalg.norm(_positions(env) - before, axis=1) > cfg.move_tolerance
+        if info.get("invalid_reason"):
+            episode.invalid = f"env: {info['invalid_reason']}"
+        elif moved.sum() > 1 or (moved.any() and not moved[target]):
+            episode.invalid = f"{primitive} moved {int(moved.sum())} objects"
+        elif primitive == "pick" and (env.holding is None or env.holding.body != env.objects[target].body):
+            episode.invalid = "pick did not grasp the target"
+        elif primitive == "place" and env.holding is not None:
+            episode.invalid = "place did not release the object"
+        elif (
+            env.holding is None
+            and len(episode.steps) >= 2 * (n - 1)
+            and separated(_positions(env), cfg.separation)
+        ):
+            break
+        elif done:
+            episode.invalid = "step cap before the scene was scattered"
+        if episode.invalid:
+            return episode
+    t = len(episode.steps)
+    alternates = all(s.primitive == ("pick" if j % 2 == 0 else "place") for j, s in enumerate(episode.steps))
+    if not 2 * (n - 2) <= t <= 2 * n:
+        episode.invalid = f"length {t} outside [{2 * (n - 2)}, {2 * n}]"
+    elif not alternates:
+        episode.invalid = "pick and place do not alternate"
+    return episode
+
+
+def reverse(episode: Deconstruction) -> list[Transition]:
+    """The construction transitions of a valid deconstruction episode, in construction order (§6.5)."""
+    steps = episode.steps
+    zeros = np.zeros_like(steps[0].recorded_in_hand)
+    # in_hand[i]: construction in-hand image of D_i (what a construction PICK that led to D_i saw).
+    in_hand = [s.recorded_in_hand if s.primitive == "place" else zeros for s in steps] + [zeros]
+    states = [s.obs for s in steps] + [steps[-1].next_obs]
+    obs = [Observation(st.heightmap, h, st.holding) for st, h in zip(states, in_hand, strict=True)]
+    return [
+        Transition(
+            obs=obs[j + 1],
+            action=steps[j].action,
+            reward=1.0 if j == 0 else 0.0,
+            done=j == 0,
+            next_obs=obs[j],
+            step_left=j,
+            expert=True,
+        )
+        for j in range(len(steps) - 1, -1, -1)
+    ]
+
+
+def expert_episode(env: Any, cfg: ExpertConfig) -> tuple[TransitionBatch | None, Deconstruction]:
+    """One deconstruction episode and, when it is valid, its reversal as a batch (construction order)."""
+    episode = deconstruct(env, cfg)
+    if episode.invalid is not None:
+        return None, episode
+    return TransitionBatch.stack(reverse(episode)), episode

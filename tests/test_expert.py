@@ -1,0 +1,160 @@
+"""Deconstruction expert and expert generation on real pybullet scenes and real dataset files."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from actor.env import make
+from actor.env.expert import expert_episode, separated
+from actor.expert_gen import generate
+from common.config import Config, ExpertConfig
+from common.dataset import read_dataset, scan_dataset
+from common.geometry import projection, rotated_crop
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _valid_episode(task: str, action_space: str = "xyt", seed: int = 0, tries: int = 5):  # noqa: ANN202
+    cfg = ExpertConfig()
+    for k in range(tries):
+        env = make(task, action_space, seed=seed + k)
+        batch, decon = expert_episode(env, cfg)
+        if batch is not None:
+            return env, batch, decon
+        env.close()
+    raise AssertionError(f"no valid {task} deconstruction in {tries} seeds (last: {decon.invalid})")
+
+
+@pytest.mark.parametrize("task", ["2s", "4h1"])
+def test_reversed_episode_rebuilds_the_goal(task: str) -> None:
+    env, batch, decon = _valid_episode(task)
+    n, t = len(env.objects), len(batch)
+    assert 2 * (n - 1) <= t <= 2 * n
+    # The construction episode starts from the scattered end of the deconstruction, empty-handed.
+    assert separated(np.array([pos for pos, _ in env.object_poses()]), ExpertConfig().separation)
+    assert not batch.holding[0] and np.array_equal(batch.heightmap[0], decon.steps[-1].next_obs.heightmap)
+    np.testing.assert_array_equal(batch.holding, np.arange(t) % 2 == 1)
+    np.testing.assert_array_equal(batch.next_holding, np.arange(t) % 2 == 0)
+    np.testing.assert_array_equal(batch.reward, (np.arange(t) == t - 1).astype(np.float32))
+    np.testing.assert_array_equal(batch.done, np.arange(t) == t - 1)
+    np.testing.assert_array_equal(batch.step_left, np.arange(t)[::-1])
+    np.testing.assert_array_equal(batch.next_heightmap[:-1], batch.heightmap[1:])
+    np.testing.assert_array_equal(batch.next_in_hand[:-1], batch.in_hand[1:])
+    assert batch.expert.all()
+    # Executing the construction actions from the scattered scene rebuilds the goal: reward 1 and done.
+    env.steps = 0  # a new (construction) episode's step budget
+    for k in range(t):
+        _, reward, done, info = env.step(batch.action[k])
+        assert info["grasped"] == bool(batch.next_holding[k]), f"step {k}: {info}"
+        assert done == (k == t - 1) and reward == float(k == t - 1), f"step {k}: {info}"
+    env.close()
+
+
+def test_actions_are_grid_actions_and_in_hand_images_are_construction_crops() -> None:
+    env, batch, _ = _valid_episode("4s", seed=10)
+    grid = env.grid
+    for a in batch.action:
+        np.testing.assert_array_equal(grid.validate(a), a)
+        np.testing.assert_array_equal(grid.from_pose(grid.to_pose(a, z=0.05)), a)
+    picks = ~batch.holding  # construction PICKs: s' holds what the pick at that pose cropped from s
+    for k in np.nonzero(picks)[0]:
+        px, py, th = batch.action[k]
+        want = rotated_crop(batch.heightmap[k][None], px, py, grid.thetas[th])[0]
+        np.testing.assert_allclose(batch.next_in_hand[k, 0], want, atol=1e-6)
+        assert batch.next_in_hand[k].max() > 0.02  # the crop shows the picked block
+    assert not batch.in_hand[picks].any() and not batch.next_in_hand[~picks].any()
+    env.close()
+
+
+def test_6dof_in_hand_images_are_projections() -> None:
+    env, batch, _ = _valid_episode("2s", "6dof", seed=20)
+    grid = env.grid
+    assert batch.action.shape[1] == 6 and batch.in_hand.shape[1:] == (3, 24, 24)
+    for k in np.nonzero(~batch.holding)[0]:
+        px, py, th, z, phi, psi = batch.action[k]
+        want = projection(
+            batch.heightmap[k][None], px, py, grid.zs[z], grid.thetas[th], grid.phis[phi], grid.psis[psi],
+            grid.resolution,
+        )[0]  # fmt: skip
+        np.testing.assert_allclose(batch.next_in_hand[k], want, atol=1e-5)
+        assert batch.next_in_hand[k].sum() > 0
+    env.close()
+
+
+def _cfg(task: str = "2s") -> Config:
+    return dataclasses.replace(Config(), env=dataclasses.replace(Config().env, task=task))
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "common.cli", "expert", "--task", "2s", "--seed", "3", *args]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("ref") / "2s.expert"
+    summary = generate(_cfg(), path, transitions=40, workers=1, seed=3)
+    assert summary["transitions"] >= 40 and not summary["interrupted"]
+    return path
+
+
+def test_generation_is_deterministic_for_any_worker_count(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / "2s.expert"
+    run = subprocess.run(
+        _cli("--transitions", "40", "--workers", "2", "--out", str(out), "--json"),
+        capture_output=True, text=True, cwd=ROOT, timeout=120,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    summary = json.loads(run.stdout.strip().splitlines()[-1])
+    assert set(summary) >= {"episodes", "valid_rate", "transitions", "seconds", "env_steps_per_s"}
+    assert summary["transitions"] >= 40 and summary["valid_rate"] > 0.9
+    assert "transitions/s" in run.stderr and "valid_rate" in run.stderr
+    assert out.read_bytes() == reference.read_bytes()
+    header, batch = read_dataset(out)
+    assert header["task"] == "2s" and header["counts"]["transitions"] == len(batch) == summary["transitions"]
+    assert header["counts"]["episodes"] == int(batch.done.sum())
+
+
+def test_resume_after_a_killed_run_and_a_torn_file(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / "2s.expert"
+    proc = subprocess.Popen(_cli("--transitions", "40", "--workers", "2", "--out", str(out)), cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and not (out.exists() and len(scan_dataset(out).chunks) >= 3):
+        time.sleep(0.05)
+    proc.kill()
+    proc.wait(timeout=30)
+    kept = len(scan_dataset(out).chunks)
+    assert kept >= 3
+    generate(_cfg(), out, transitions=40, workers=1, seed=3)
+    assert out.read_bytes() == reference.read_bytes()
+    raw = reference.read_bytes()
+    torn = tmp_path / "torn.expert"
+    torn.write_bytes(raw[: scan_dataset(reference).chunks[4].offset + 50])
+    generate(_cfg(), torn, transitions=40, workers=1, seed=3)
+    assert torn.read_bytes() == raw
+
+
+def test_ctrl_c_keeps_finished_episodes(tmp_path: Path) -> None:
+    out = tmp_path / "2s.expert"
+    proc = subprocess.Popen(_cli("--transitions", "100000", "--workers", "2", "--out", str(out), "--json"),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)  # fmt: skip
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and not (out.exists() and len(scan_dataset(out).chunks) >= 2):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGINT)
+    stdout, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    header, batch = read_dataset(out)
+    assert summary["interrupted"] and summary["transitions"] == len(batch) >= 4
+    assert batch.done[-1]  # whole episodes only
