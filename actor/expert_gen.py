@@ -87,6 +87,10 @@ def _work(episode: int) -> EpisodeResult:
     return run_episode(w["task"], w["env_cfg"], w["expert_cfg"], w["seed"], episode)
 
 
+def _progress_fields(tried: int, valid: int) -> dict[str, str | int]:
+    return {"valid_rate": f"{100.0 * valid / max(tried, 1):.1f}%", "episodes": tried}
+
+
 def dataset_header(cfg: Config, seed: int) -> dict[str, Any]:
     """The header of the dataset a run of ``cfg`` writes: everything that decides its contents."""
     import pybullet
@@ -114,6 +118,10 @@ def generate(
         raise ValueError(f"transitions must be positive, got {transitions}")
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
+    from actor.env import TASK_NAMES
+
+    if cfg.env.task not in TASK_NAMES:
+        raise ValueError(f"unknown task {cfg.env.task!r} (known: {', '.join(TASK_NAMES)})")
     writer = DatasetWriter(out, dataset_header(cfg, seed), resume=True)
     counts = dataset_counts(writer.chunks)
     next_episode, valid, rows = counts["episodes_tried"], counts["episodes"], writer.rows
@@ -139,10 +147,7 @@ def generate(
                 valid += 1
                 rows += len(result.batch)
                 writer.append(result.batch, meta={"episodes": 1, "next_episode": next_episode})
-            tried = next_episode - tried0
-            progress.update(
-                rows, valid_rate=f"{100.0 * (valid - valid0) / max(tried, 1):.1f}%", episodes=tried
-            )
+            progress.update(rows, **_progress_fields(next_episode - tried0, valid - valid0))
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -150,7 +155,7 @@ def generate(
             pool.terminate()
             pool.join()
         writer.close()
-        progress.update(rows, force=True, episodes=next_episode - tried0)
+        progress.update(rows, force=True, **_progress_fields(next_episode - tried0, valid - valid0))
         progress.close()
     seconds = time.perf_counter() - start
     tried = next_episode - tried0

@@ -2,7 +2,8 @@
 
     python bench/env_throughput.py --tasks 4s h4 --episodes 20 [--action-space xyt] [--seed 0]
 
-Per task: env steps per second of wall time (episode setup included), the valid-episode rate, mean
+Per task: env steps per second of wall time (episode setup included: a fresh env and its goal structure
+per episode, as the generator does), the same over step time only, the valid-episode rate, mean
 simulation steps per PICK and per PLACE, and the share of step time spent in physics, rendering and Python
 (from ``info["timing"]``). Prints a table and writes bench/out/env_throughput_<action space>.json.
 Goals (project issue #2): ≥ 60 steps/s on 4s and h4; validity ≥ 98 % on block tasks, ≥ 90 % random/ramp.
@@ -44,6 +45,7 @@ def bench_task(task: str, action_space: str, episodes: int, seed: int) -> dict:
         "valid_rate": sum(r.invalid is None for r in results) / episodes,
         "env_steps": steps,
         "steps_per_s": steps / seconds if seconds else 0.0,
+        "step_only_per_s": steps / sum(timing.values()) if timing else 0.0,
         "sim_steps_per_pick": float(np.mean(picks)) if picks else 0.0,
         "sim_steps_per_place": float(np.mean(places)) if places else 0.0,
         "split": {k.removesuffix("_s"): v / step_time for k, v in sorted(timing.items())},
@@ -60,7 +62,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="bench/out")
     args = ap.parse_args(argv)
     rows = []
-    print(f"{'task':<10}{'steps/s':>9}{'valid':>8}{'sim/pick':>10}{'sim/place':>10}  physics/render/python")
+    print(
+        f"{'task':<10}{'steps/s':>9}{'step-only':>10}{'valid':>8}{'sim/pick':>10}{'sim/place':>10}"
+        "  physics/render/python"
+    )
     for task in args.tasks:
         start = time.perf_counter()
         row = bench_task(task, args.action_space, args.episodes, args.seed)
@@ -68,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
         split = "/".join(f"{100 * row['split'].get(k, 0.0):.0f}%" for k in ("physics", "render", "python"))
         print(
-            f"{task:<10}{row['steps_per_s']:>9.1f}{100 * row['valid_rate']:>7.0f}%"
+            f"{task:<10}{row['steps_per_s']:>9.1f}{row['step_only_per_s']:>10.1f}{100 * row['valid_rate']:>7.0f}%"
             f"{row['sim_steps_per_pick']:>10.0f}{row['sim_steps_per_place']:>10.0f}  {split}"
             + (f"  invalid: {row['invalid_reasons']}" if row["invalid_reasons"] else "")
         )

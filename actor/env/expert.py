@@ -47,7 +47,6 @@ class Deconstruction:
 
     steps: list[DeconstructionStep] = field(default_factory=list)
     invalid: str | None = None
-    n_objects: int = 0
 
 
 def _positions(env: Any) -> np.ndarray:
@@ -169,7 +168,7 @@ def deconstruct(env: Any, cfg: ExpertConfig) -> Deconstruction:
     """Run one deconstruction episode from ``env.reset_goal()`` and check it against §6.3–6.4."""
     obs = env.reset_goal()
     n = len(env.objects)
-    episode = Deconstruction(n_objects=n)
+    episode = Deconstruction()
     zeros = np.zeros_like(obs.in_hand)
     target, hang = -1, 0.0
     while True:
