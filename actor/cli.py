@@ -122,7 +122,7 @@ def eval_main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(args.config, args.set) if args.config or args.set else None
         result = evaluate(cfg, args.checkpoint, args.task, args.episodes, args.workers, args.seed)
-    except (ConfigError, ValueError, FileNotFoundError) as exc:
+    except ValueError as exc:
         print(f"asrse3 eval: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(result) if args.json else format_result(result), flush=True)

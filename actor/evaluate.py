@@ -24,6 +24,7 @@ import torch
 
 from actor.policy import ActorPolicy, ArchitectureMismatch
 from common.config import Config, config_from_dict
+from learner.checkpoint import describe_net, read_checkpoint, read_header
 from learner.networks import arch_hash
 
 Z95 = 1.959963984540054
@@ -47,23 +48,12 @@ def eval_seed(seed: int, episode: int) -> int:
     return int(np.random.SeedSequence([seed, episode, _EVAL_STREAM]).generate_state(1)[0])
 
 
-def load_checkpoint(path: str | Path) -> tuple[Config, dict[str, torch.Tensor], dict[str, Any]]:
-    """(config, online network tensors, meta {step, arch}) of a learner checkpoint file."""
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"checkpoint '{p}' does not exist")
-    try:
-        data = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types on a torn or foreign file
-        raise ValueError(f"checkpoint '{p}' is not readable: {type(exc).__name__}: {exc}") from exc
-    if not isinstance(data, dict) or "config" not in data or "agent" not in data:
-        raise ValueError(f"checkpoint '{p}' lacks the 'config' and 'agent' entries")
-    agent = data["agent"]
-    return (
-        config_from_dict(data["config"]),
-        agent["nets"],
-        {"step": int(agent["step"]), "arch": agent["arch"]},
-    )
+def read_policy_state(path: str | Path) -> tuple[Config, dict[str, torch.Tensor], dict[str, Any]]:
+    """(config, online network tensors, counters) of a learner checkpoint (``learner.checkpoint`` format,
+    verified); ``CheckpointError`` (a ValueError) names the file and the problem."""
+    ckpt = read_checkpoint(path)
+    counters = {"step": int(ckpt.agent.get("step", 0))} | dict(ckpt.counters)
+    return config_from_dict(ckpt.config), ckpt.agent["nets"], counters
 
 
 def run_episode(policy: ActorPolicy, cfg: Config, episode_seed: int) -> dict[str, Any]:
@@ -84,11 +74,11 @@ def run_episode(policy: ActorPolicy, cfg: Config, episode_seed: int) -> dict[str
     return {"success": success, "length": steps, "reason": reason}
 
 
-def _policy(cfg: Config, checkpoint: str, threads: int | None) -> tuple[ActorPolicy, dict[str, Any]]:
-    _, tensors, meta = load_checkpoint(checkpoint)
+def _policy(cfg: Config, checkpoint: str, threads: int | None) -> ActorPolicy:
+    _, tensors, counters = read_policy_state(checkpoint)
     policy = ActorPolicy(cfg, threads=threads)
-    policy.load_state(tensors, version=meta["step"], step=meta["step"])
-    return policy, meta
+    policy.load_state(tensors, version=int(counters.get("version", 0)), step=int(counters["step"]))
+    return policy
 
 
 _WORKER: dict[str, Any] = {}
@@ -97,7 +87,7 @@ _WORKER: dict[str, Any] = {}
 def _init_worker(cfg_dict: dict[str, Any], checkpoint: str) -> None:
     cfg = config_from_dict(cfg_dict)
     _WORKER["cfg"] = cfg
-    _WORKER["policy"], _ = _policy(cfg, checkpoint, threads=1)
+    _WORKER["policy"] = _policy(cfg, checkpoint, threads=1)
 
 
 def _worker_episode(job: tuple[int, int]) -> tuple[int, dict[str, Any]]:
@@ -120,24 +110,24 @@ def evaluate(
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     checkpoint = str(checkpoint_path)
-    ck_cfg, _, meta = load_checkpoint(checkpoint)
-    cfg = cfg or ck_cfg
+    header = read_header(checkpoint)
+    cfg = cfg or config_from_dict(header.config)
     if task is not None:
         from actor.env.tasks import get_task
 
         get_task(task)
         cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, task=task))
-    if arch_hash(cfg) != meta["arch"]:
+    if arch_hash(cfg) != header.arch:
         raise ArchitectureMismatch(
-            f"checkpoint '{checkpoint}' holds architecture {meta['arch']!r}, the eval config builds "
-            f"{arch_hash(cfg)!r}: evaluate with the checkpoint's model and env.action_space"
+            f"checkpoint '{checkpoint}' holds architecture {header.arch!r} ({describe_net(header.net)}), the "
+            f"eval config builds {arch_hash(cfg)!r}: evaluate with the checkpoint's model and env.action_space"
         )
     jobs = [(k, eval_seed(seed, k)) for k in range(episodes)]
     start = time.monotonic()
     if workers == 1:
         threads = torch.get_num_threads()
         try:
-            policy, _ = _policy(cfg, checkpoint, threads=1)
+            policy = _policy(cfg, checkpoint, threads=1)
             results = [run_episode(policy, cfg, s) for _, s in jobs]
         finally:
             torch.set_num_threads(threads)
@@ -151,7 +141,7 @@ def evaluate(
     lo, hi = wilson_interval(successes, episodes)
     return {
         "checkpoint": checkpoint,
-        "step": meta["step"],
+        "step": int(header.counters.get("step", 0)),
         "task": cfg.env.task,
         "action_space": cfg.env.action_space,
         "episodes": episodes,

@@ -80,7 +80,7 @@ class ActorPolicy:
         reply must not roll back weights that arrived by broadcast in the meantime)."""
         if weights.arch != self.arch:
             raise ArchitectureMismatch(
-                f"weights version {weights.version} have architecture {weights.arch!r}, but this actor's "
+                f"weights (version {weights.version}) are for architecture {weights.arch!r}, but this actor's "
                 f"networks are {self.arch!r} (model {self.cfg.model.architecture}/{self.cfg.model.size}, "
                 f"width {self.cfg.model.width}, action space {self.cfg.env.action_space}): the learner and "
                 "the actor must run with the same model and env config"

@@ -56,6 +56,7 @@ FLUSH_SECONDS = 10.0
 WEIGHTS_QUERY_TIMEOUT = 2.0
 WAIT_LOG_SECONDS = 10.0
 STEP_CAP = "step cap"
+SEND_POLL_SECONDS = 1.0
 
 
 def actor_seeds(run_seed: int, actor_id: int, incarnation: int) -> tuple[int, np.random.Generator]:
@@ -164,6 +165,22 @@ class ActorService:
         result = self.policy.act(obs, eps, rng)
         return result.actions[0], result, eps
 
+    def _send(self, sender: TransitionSender, tr: Transition, episode: int, t: int, version: int) -> bool:
+        """Hand a transition to the outbox, waiting while it is full (the replay is behind or gone) but
+        not past a stop; False when the stop came first and the transition was not sent."""
+        while True:
+            try:
+                sender.send(tr, episode=episode, t=t, policy_version=version, timeout=SEND_POLL_SECONDS)
+                return True
+            except TimeoutError:
+                if self.stop.is_set():
+                    return False
+                log.warning(
+                    "actor %s: outbox full (%d unacknowledged), waiting for the replay",
+                    self.name,
+                    sender.unacked,
+                )
+
     def _log_frame(self, viz: Viz, obs: Observation, action: np.ndarray, result: Any) -> None:
         step = self.counters["steps"]
         if result is None or not viz.wants_frame(step):
@@ -197,7 +214,8 @@ class ActorService:
             action, result, eps = self._choose(obs, episode, rng)
             next_obs, reward, done, info = env.step(action)
             tr = Transition(obs, action, reward, done, next_obs, env.max_steps - env.steps, False)
-            sender.send(tr, episode=episode, t=t, policy_version=version)
+            if not self._send(sender, tr, episode, t, version):
+                return None
             self._log_frame(viz, obs, action, result)
             self.counters["steps"] += 1
             obs, t = next_obs, t + 1
@@ -211,8 +229,9 @@ class ActorService:
             "epsilon": eps,
         }
 
-    def _expert_episode(self, env: Any, episode: int, sender: TransitionSender) -> dict[str, Any]:
-        """One deconstruction episode; its reversal is sent when it is valid (§6 of ENVIRONMENTS.md)."""
+    def _expert_episode(self, env: Any, episode: int, sender: TransitionSender) -> dict[str, Any] | None:
+        """One deconstruction episode; its reversal is sent when it is valid (§6 of ENVIRONMENTS.md).
+        None when a stop interrupted the sending."""
         from actor.env.expert import deconstruct, reverse
 
         decon = deconstruct(env, self.cfg.expert)
@@ -228,7 +247,8 @@ class ActorService:
             }
         transitions = reverse(decon)
         for t, tr in enumerate(transitions):
-            sender.send(tr, episode=episode, t=t, policy_version=0)
+            if not self._send(sender, tr, episode, t, 0):
+                return None
         return {
             "success": True,
             "length": len(transitions),

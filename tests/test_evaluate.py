@@ -8,10 +8,11 @@ import pytest
 import torch
 
 from actor.cli import eval_main
-from actor.evaluate import evaluate, load_checkpoint, wilson_interval
+from actor.evaluate import evaluate, read_policy_state, wilson_interval
 from actor.policy import ArchitectureMismatch
 from common.config import load_config
 from learner.agent import Agent
+from learner.checkpoint import CheckpointError, save_checkpoint
 
 TINY = ["model.width=0.125", "learner.device=cpu", "env.task=2s"]
 
@@ -28,10 +29,8 @@ def checkpoint(tmp_path_factory):
     cfg = load_config(None, TINY)
     torch.manual_seed(0)
     agent = Agent(cfg)
-    agent.step = 7
     path = tmp_path_factory.mktemp("ckpt") / "tiny.ckpt"
-    torch.save({"config": cfg.to_dict(), "agent": agent.state_dict()}, path)
-    return path
+    return save_checkpoint(path, cfg, agent.state_dict(), {"step": 7, "version": 3})
 
 
 def test_wilson_interval_known_values():
@@ -71,15 +70,30 @@ def test_eval_cli_prints_json(checkpoint, capsys):
 
 
 def test_eval_refuses_bad_input(checkpoint, tmp_path, capsys):
-    with pytest.raises(FileNotFoundError, match="does not exist"):
+    with pytest.raises(CheckpointError, match="does not exist"):
         evaluate(None, tmp_path / "missing.ckpt")
     torn = tmp_path / "torn.ckpt"
-    torn.write_bytes(checkpoint.read_bytes()[:100])
-    with pytest.raises(ValueError, match="not readable"):
-        load_checkpoint(torn)
+    torn.write_bytes(checkpoint.read_bytes()[:-100])
+    with pytest.raises(CheckpointError, match="truncated"):
+        read_policy_state(torn)
+    with pytest.raises(CheckpointError, match="truncated"):
+        evaluate(None, torn, episodes=1)
     with pytest.raises(ValueError, match="unknown task"):
         evaluate(None, checkpoint, "7s", episodes=1)
     with pytest.raises(ArchitectureMismatch, match="architecture"):
         evaluate(load_config(None, ["model.width=0.25"]), checkpoint, episodes=1)
     assert eval_main(["--checkpoint", str(tmp_path / "missing.ckpt")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_read_policy_state_returns_the_online_nets(tmp_path):
+    cfg = load_config(None, TINY)
+    agent = Agent(cfg)
+    with torch.no_grad():
+        for p in agent.target.parameters():
+            p.zero_()
+    path = save_checkpoint(tmp_path / "c.ckpt", cfg, agent.state_dict(), {"step": 1, "version": 1})
+    got_cfg, tensors, counters = read_policy_state(path)
+    assert got_cfg == cfg and counters["version"] == 1
+    own = agent.nets.state_dict()
+    assert set(tensors) == set(own) and all(torch.equal(tensors[k], own[k]) for k in own)
