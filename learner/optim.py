@@ -40,8 +40,13 @@ def autocast(device: torch.device, dtype: torch.dtype | None) -> contextlib.Abst
 
 
 def make_optimizers(nets: nn.ModuleList, lr: float, weight_decay: float) -> list[torch.optim.Adam]:
-    """One Adam per network (q1..q_n), as the reference trains them."""
-    return [torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay) for net in nets]
+    """One Adam per network (q1..q_n), as the reference trains them; the fused kernel on CUDA."""
+    return [
+        torch.optim.Adam(
+            net.parameters(), lr=lr, weight_decay=weight_decay, fused=next(net.parameters()).is_cuda or None
+        )
+        for net in nets
+    ]
 
 
 def clamp_gradients(nets: nn.Module, limit: float) -> None:

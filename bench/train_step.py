@@ -1,0 +1,241 @@
+"""Seconds per training step (``Agent.update``, batch 32) per algorithm × representation × size × precision.
+
+Prints a table with the FCN/ASRSE3 ratio per algorithm (paper Table 1b: SDQfD 1.094 vs 0.173 s, DQN 0.357 vs
+0.149, BC 0.854 vs 0.123 on an RTX 2080Ti), the FLOPs of one step (``torch.utils.flop_counter``) and the
+achieved FLOP/s against a matmul peak measured in the same run; writes JSON to ``bench/out/``.
+
+    python bench/train_step.py                       # quick CPU subset (x-y-θ, compact, width 0.125)
+    python bench/train_step.py --device cuda --all   # every combination on a GPU
+    python bench/train_step.py --reprs asrse3-xyt,fcn-xyt --algos sdqfd --sizes paper --width 1
+
+Timings taken on a shared machine are noisy; compare ratios from one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from common.actions import grid_from_config
+from common.config import load_config
+from common.transition import TransitionBatch, in_hand_channels
+from learner.agent import Agent
+from learner.networks import parameter_count
+
+ALGOS = ("sdqfd", "dqfd", "adet", "dqn", "bc")
+REPRS = ("asrse3-xyt", "asrse3-6dof", "fcn-xyt")
+SIZES = ("paper", "compact")
+
+
+def synthetic_batch(cfg, b: int, rng: np.random.Generator) -> TransitionBatch:  # noqa: ANN001
+    """Heightmaps with a few blocks, random grid actions, half expert; enough to exercise every code path."""
+    grid = grid_from_config(cfg.env)
+    c = in_hand_channels(cfg.env.action_space)
+
+    def heightmaps() -> np.ndarray:
+        hm = np.zeros((b, grid.size, grid.size), np.float32)
+        for i in range(b):
+            for _ in range(3):
+                r, col = rng.integers(0, grid.size - 10, 2)
+                hm[i, r : r + 10, col : col + 10] += 0.03
+        return hm
+
+    return TransitionBatch(
+        heightmap=heightmaps(),
+        in_hand=rng.random((b, c, 24, 24)).astype(np.float32),
+        holding=rng.random(b) < 0.5,
+        action=np.stack([rng.integers(0, n, b) for n in grid.sizes], axis=1),
+        reward=(rng.random(b) < 0.2).astype(np.float32),
+        done=rng.random(b) < 0.2,
+        next_heightmap=heightmaps(),
+        next_in_hand=rng.random((b, c, 24, 24)).astype(np.float32),
+        next_holding=rng.random(b) < 0.5,
+        step_left=np.full(b, 5, np.int64),
+        expert=np.arange(b) < b // 2,
+    )
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def matmul_peak(device: torch.device, dtype: torch.dtype, n: int) -> float:
+    """FLOP/s of a square n×n matmul, best of a few runs."""
+    a = torch.randn(n, n, device=device, dtype=dtype)
+    b = torch.randn(n, n, device=device, dtype=dtype)
+    best = float("inf")
+    for _ in range(5):
+        _sync(device)
+        t = time.perf_counter()
+        a @ b
+        _sync(device)
+        best = min(best, time.perf_counter() - t)
+    return 2 * n**3 / best
+
+
+def bench_one(overrides: list[str], batch_size: int, warmup: int, steps: int) -> dict:
+    cfg = load_config(None, overrides)
+    agent = Agent(cfg)
+    batch = synthetic_batch(cfg, batch_size, np.random.default_rng(0))
+    for _ in range(warmup):
+        agent.update(batch)
+    with FlopCounterMode(display=False) as counter:
+        agent.update(batch)
+    flops = counter.get_total_flops()
+    times = []
+    for _ in range(steps):
+        _sync(agent.device)
+        t = time.perf_counter()
+        agent.update(batch)
+        _sync(agent.device)
+        times.append(time.perf_counter() - t)
+    sec = float(np.median(times))
+    return {
+        "seconds_per_step": sec,
+        "seconds_min": float(min(times)),
+        "flops_per_step": int(flops),
+        "achieved_flops": flops / sec,
+        "parameters": parameter_count(agent.nets),
+        "device": agent.device.type,
+    }
+
+
+def machine() -> dict:
+    info = {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "cpu": platform.processor() or platform.machine(),
+        "threads": torch.get_num_threads(),
+    }
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                info["cpu"] = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    if torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name()
+    return info
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--device", choices=("cpu", "cuda"), default="cuda" if torch.cuda.is_available() else "cpu"
+    )
+    p.add_argument("--all", action="store_true", help="every algorithm, representation and size")
+    p.add_argument("--algos", default="", help=f"comma list of {','.join(ALGOS)}")
+    p.add_argument("--reprs", default="", help=f"comma list of {','.join(REPRS)}")
+    p.add_argument("--sizes", default="", help=f"comma list of {','.join(SIZES)}")
+    p.add_argument("--precisions", default="fp32,bf16")
+    p.add_argument(
+        "--width", type=float, default=0.0, help="channel multiplier (default 1 on CUDA, 0.125 on CPU)"
+    )
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--warmup", type=int, default=0, help="default 3 on CUDA, 1 on CPU")
+    p.add_argument("--steps", type=int, default=0, help="timed steps (default 10 on CUDA, 2 on CPU)")
+    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    p.add_argument("--out", default="bench/out")
+    args = p.parse_args(argv)
+
+    cuda = args.device == "cuda"
+    if cuda and not torch.cuda.is_available():
+        p.error("--device cuda: no CUDA device here")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    quick = not cuda and not args.all
+    algos = args.algos.split(",") if args.algos else (("sdqfd", "dqn", "bc") if quick else ALGOS)
+    reprs = args.reprs.split(",") if args.reprs else (("asrse3-xyt", "fcn-xyt") if quick else REPRS)
+    sizes = args.sizes.split(",") if args.sizes else (("compact",) if quick else SIZES)
+    precisions = args.precisions.split(",")
+    width = args.width or (1.0 if cuda else 0.125)
+    warmup = args.warmup or (3 if cuda else 1)
+    steps = args.steps or (10 if cuda else 2)
+    for name, values, allowed in (
+        ("--algos", algos, ALGOS),
+        ("--reprs", reprs, REPRS),
+        ("--sizes", sizes, SIZES),
+        ("--precisions", precisions, ("fp32", "bf16")),
+    ):
+        bad = [v for v in values if v not in allowed]
+        if bad:
+            p.error(f"{name}: unknown {bad}, choose from {allowed}")
+
+    info = machine()
+    peaks = {}
+    n = 4096 if cuda else 1024
+    for prec in precisions:
+        dtype = torch.bfloat16 if prec == "bf16" else torch.float32
+        peaks[prec] = matmul_peak(torch.device(args.device), dtype, n)
+    print(f"# {info}")
+    print("# matmul peak " + ", ".join(f"{k} {v / 1e12:.2f} TFLOP/s" for k, v in peaks.items()))
+    print(f"# batch {args.batch}, width {width}, warmup {warmup}, timed steps {steps} (median)")
+    header = f"{'repr':<12} {'size':<8} {'algo':<6} {'prec':<5} {'s/step':>9} {'GFLOP':>9} {'TFLOP/s':>8} {'%peak':>6}"
+    print(header)
+    rows = []
+    for prec in precisions:
+        for size in sizes:
+            for algo in algos:
+                for rep in reprs:
+                    arch, space = rep.split("-")
+                    if arch == "fcn" and size != sizes[0]:
+                        continue  # the FCN has no q2..q5 heads: its size setting changes nothing
+                    overrides = [
+                        f"model.architecture={arch}",
+                        f"env.action_space={space}",
+                        f"model.size={size}",
+                        f"model.width={width}",
+                        f"agent.algorithm={algo}",
+                        f"learner.device={args.device}",
+                        f"learner.precision={prec}",
+                        f"learner.batch_size={args.batch}",
+                    ]
+                    r = bench_one(overrides, args.batch, warmup, steps)
+                    r.update(repr=rep, size=size, algo=algo, precision=prec, width=width)
+                    r["fraction_of_peak"] = r["achieved_flops"] / peaks[prec]
+                    rows.append(r)
+                    print(
+                        f"{rep:<12} {size:<8} {algo:<6} {prec:<5} {r['seconds_per_step']:>9.4f} "
+                        f"{r['flops_per_step'] / 1e9:>9.1f} {r['achieved_flops'] / 1e12:>8.3f} "
+                        f"{100 * r['fraction_of_peak']:>5.1f}%",
+                        flush=True,
+                    )
+    ratios = []
+    by_key = {(r["repr"], r["size"], r["algo"], r["precision"]): r for r in rows}
+    for (rep, size, algo, prec), r in by_key.items():
+        if rep != "asrse3-xyt":
+            continue
+        fcn = by_key.get(("fcn-xyt", sizes[0], algo, prec))
+        if fcn is not None:
+            ratio = fcn["seconds_per_step"] / r["seconds_per_step"]
+            ratios.append({"algo": algo, "size": size, "precision": prec, "fcn_over_asrse3": ratio})
+    if ratios:
+        print("# FCN / ASRSE3 (x-y-θ) seconds per step; paper Table 1b: SDQfD 6.3, DQN 2.4, BC 6.9")
+        for q in ratios:
+            print(f"  {q['algo']:<6} {q['size']:<8} {q['precision']:<5} {q['fcn_over_asrse3']:.2f}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"train_step-{args.device}-{time.strftime('%Y%m%d-%H%M%S')}.json"
+    payload = {
+        "machine": info,
+        "matmul_peak_flops": peaks,
+        "batch": args.batch,
+        "rows": rows,
+        "ratios": ratios,
+    }
+    path.write_text(json.dumps(payload, indent=2))
+    print(f"# wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
