@@ -101,6 +101,7 @@ class ReplayService:
         self.inserted = [0, 0]
         self.samples_served = 0
         self.retries = 0
+        self.failure: BaseException | None = None
         root = storage_dir(cfg)
         self.logs = (
             SegmentLog(root / "expert", rc.segment_bytes),
@@ -134,7 +135,7 @@ class ReplayService:
                 except WireError as exc:
                     log.warning("replay log %s: skipping an undecodable record: %s", lg.dir, exc)
                     continue
-                self._insert(msg, item, persist=False)
+                self._store(msg, item, persist=False)  # records are unique: each was logged once, when new
         self.limiter.restore(self.inserted[SELFPLAY])
         restored = self.storage.sizes()
         if any(lg.records for lg in self.logs):
@@ -151,12 +152,9 @@ class ReplayService:
         self.rejected[reason] += 1
         log.warning("replay: dropped a transition from '%s': %s", sender, detail)
 
-    def _insert(self, msg: Any, raw: bytes, persist: bool) -> str:
-        """Validate delivery, persist and insert one decoded transition; returns its delivery status."""
-        status = self.delivery.classify(msg.actor, msg.incarnation, msg.seq)
-        if status in (DUPLICATE, STALE):
-            return status
-        if status == NEW_INCARNATION:
+    def _store(self, msg: Any, raw: bytes, persist: bool) -> None:
+        """Persist (when ingesting) and insert one accepted transition, and record it as delivered."""
+        if self.delivery.classify(msg.actor, msg.incarnation, msg.seq) == NEW_INCARNATION:
             self.storage.end_streams(msg.actor, msg.incarnation)
         code = EXPERT if msg.transition.expert else SELFPLAY
         if persist:
@@ -173,7 +171,6 @@ class ReplayService:
         self.inserted[code] += 1
         if code == SELFPLAY:
             self.limiter.insert()
-        return status
 
     def ingest(self, items: list[tuple[str, bytes]]) -> dict[tuple[str, int], list[int]]:
         """One ingest round: returns the seqs to acknowledge per (actor, incarnation), logs synced."""
@@ -190,7 +187,7 @@ class ReplayService:
                     sender, "actor_mismatch", f"field 'actor' is {msg.actor!r} but the key names {sender!r}"
                 )
                 continue
-            status = self._insert(msg, data, persist=True)
+            status = self.delivery.classify(msg.actor, msg.incarnation, msg.seq)
             if status == STALE:
                 self._reject(
                     sender, "stale_incarnation", f"incarnation {msg.incarnation} is older than the current"
@@ -198,6 +195,8 @@ class ReplayService:
                 continue
             if status == DUPLICATE:
                 self.duplicates += 1
+            else:
+                self._store(msg, data, persist=True)
             acks[(msg.actor, msg.incarnation)].append(msg.seq)
         for lg in self.logs:
             lg.sync()
@@ -304,6 +303,15 @@ class ReplayService:
             self.stop.set()
 
     # -- lifetime ---------------------------------------------------------------------------------------
+    def _guarded(self, loop: Any, *args: Any) -> None:
+        """Run a service loop; a bug in one stops the whole service instead of leaving it half alive."""
+        try:
+            loop(*args)
+        except BaseException as exc:
+            log.exception("replay: %s failed; stopping", threading.current_thread().name)
+            self.failure = exc
+            self.stop.set()
+
     def run(self) -> None:
         """Declare the Zenoh entities, run the threads until ``stop`` is set, then close the logs."""
         sub = QueueSubscriber(self.session, self.keys.transitions_all)
@@ -311,9 +319,9 @@ class ReplayService:
         control = self.session.declare_subscriber(self.keys.control, self._on_control)
         token = declare_alive(self.session, self.keys, "replay", 0)
         threads = [
-            threading.Thread(target=self._ingest_loop, args=(sub,), name="replay-ingest", daemon=True),
-            threading.Thread(target=self._sample_loop, args=(queryable,), name="replay-sample", daemon=True),
-            threading.Thread(target=self._stats_loop, name="replay-stats", daemon=True),
+            threading.Thread(target=self._guarded, args=(self._ingest_loop, sub), name="replay-ingest"),
+            threading.Thread(target=self._guarded, args=(self._sample_loop, queryable), name="replay-sample"),
+            threading.Thread(target=self._guarded, args=(self._stats_loop,), name="replay-stats"),
         ]
         for t in threads:
             t.start()
@@ -328,3 +336,5 @@ class ReplayService:
         sub.close()
         for lg in self.logs:
             lg.close()
+        if self.failure is not None:
+            raise RuntimeError("replay: a service thread failed") from self.failure
