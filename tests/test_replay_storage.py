@@ -157,3 +157,28 @@ def test_rate_limiter_holds_learner_to_samples_per_insert():
     assert lim.ratio == pytest.approx(6.4)
     with pytest.raises(ValueError, match="min_size"):
         RateLimiter(min_size=0, samples_per_insert=6.4, error=2.0)
+
+
+def write_dataset(path, action_space: str, trs: list[Transition]) -> None:
+    from common.dataset import DatasetWriter, make_header
+
+    with DatasetWriter(path, make_header("2s", action_space, {}, {})) as w:
+        w.append(TransitionBatch.stack(trs[:6]))
+        w.append(TransitionBatch.stack(trs[6:]))
+
+
+def test_service_loads_expert_dataset_and_refuses_a_mismatched_one(tmp_path):
+    from replay.service import ReplayService
+
+    rng = np.random.default_rng(8)
+    trs = [tr for _ in range(3) for tr in episode(rng, 4, expert=True)]
+    write_dataset(tmp_path / "expert.ds", "xyt", trs)
+    cfg = load_config(None, [f"replay.storage_dir={tmp_path / 'replay'}"])
+    service = ReplayService(cfg, session=None, expert_path=str(tmp_path / "expert.ds"))
+    assert service.storage.sizes() == {"expert": 12, "selfplay": 0}
+    assert service.storage.expert.frames_live <= 16  # 3 episodes of 4 steps share frames (+1 per chunk edge)
+    s = service.storage.sample(32, "pretrain", np.random.default_rng(0))
+    assert s.batch.expert.all() and (s.table == EXPERT).all()
+    cfg6 = load_config(None, ["env.action_space=6dof", f"replay.storage_dir={tmp_path / 'r6'}"])
+    with pytest.raises(ValueError, match="action_space is 'xyt', this run needs '6dof'"):
+        ReplayService(cfg6, session=None, expert_path=str(tmp_path / "expert.ds"))
