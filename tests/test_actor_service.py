@@ -301,3 +301,46 @@ def test_sigterm_with_full_outbox_and_no_replay_exits_unflushed(harness_factory)
         sub.undeclare()
     assert not summary["flushed"] and summary["unacked"] == 2 and summary["steps"] == 2
     assert "outbox full" in h.log.read_text()
+
+
+def test_actor_replay_learner_loop_then_eval_of_the_learners_checkpoint(harness_factory):
+    """The actor's part of the end-to-end run: real replay and learner processes, weights that improve while
+    the actor acts, and a greedy evaluation of the checkpoint the learner leaves."""
+    from actor.evaluate import evaluate
+
+    h = harness_factory(
+        {
+            "actor": {"episodes": 0},
+            "learner": {"pretrain_steps": 0, "weights_every": 2, "batch_size": 8, "threads": 1},
+            "replay": {"min_size": 8},
+        }
+    )
+    learner_dir = h.tmp / "learner"
+    cmd = [sys.executable, "-m", "common.cli", "learner", "--config", str(h.config_path)]
+    learner_log = h.tmp / "learner.log"
+    learner = subprocess.Popen(
+        [*cmd, "--run-dir", str(learner_dir)], stdout=learner_log.open("w"), stderr=subprocess.STDOUT
+    )
+    try:
+        h.start_replay()
+        h.start_actor("learned")
+        versions: list[int] = []
+
+        def improved() -> bool:
+            versions.extend(e["policy_version"] for e in h.episodes(1, timeout=60))
+            return versions[-1] >= 3
+
+        wait_for(improved, 120, "episodes with weights version >= 3", learner, learner_log)
+        DataPublisher(h.session, h.keys.control).put(encode_control("stop", "*"))
+        summary = h.wait_exit()
+        assert learner.wait(timeout=60) == 0, learner_log.read_text()
+        assert h.replay.wait(timeout=30) == 0
+    finally:
+        if learner.poll() is None:
+            learner.kill()
+            learner.wait()
+    assert versions == sorted(versions) and versions[0] >= 1
+    assert summary["flushed"] and summary["policy_version"] >= 3
+    result = evaluate(None, learner_dir / "learner.ckpt", episodes=2, seed=1)
+    assert result["step"] >= 4 and result["episodes"] == 2
+    assert 0.0 <= result["ci95"][0] <= result["success_rate"] <= result["ci95"][1] <= 1.0
