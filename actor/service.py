@@ -12,7 +12,8 @@
   replay acks on ``acks/<actor>``) tagged with policy version, actor id, incarnation, episode and step t.
   ``step_left`` of a self-play transition is the episode budget left after it (cap − steps taken).
 - After each episode a stats message on ``stats/actor/<id>``: success, length, task, reward,
-  invalid_reason (``"step cap"`` when the budget ran out), policy_version, epsilon and throughput.
+  invalid_reason (``"step cap"`` when the budget ran out), policy_version, epsilon and throughput; for
+  ``expert`` episodes success means a valid demonstration was sent, and length is its transition count.
 - Presence: the liveliness token ``alive/actor/<id>``. Rerun frames via ``common.viz`` every ``viz.every``
   steps for the first ``viz.actors`` actors.
 - On stop the outbox is flushed (waits up to ``flush_seconds`` for acks) before the session closes.
