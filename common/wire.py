@@ -224,8 +224,9 @@ def unpack_array(
     return arr
 
 
-def _image(item: Any, name: str, shape: tuple[int, ...]) -> np.ndarray:
-    return unpack_array(item, name, _IMAGE_DTYPES, shape).astype(np.float32)
+def _image(item: Any, name: str, shape: tuple[int, ...], keep_half: bool = False) -> np.ndarray:
+    arr = unpack_array(item, name, _IMAGE_DTYPES, shape)
+    return arr if keep_half and arr.dtype == np.float16 else arr.astype(np.float32)
 
 
 def _action(item: Any, name: str, sizes: tuple[int, ...], batch: int | None = None) -> np.ndarray:
@@ -293,23 +294,25 @@ def encode_transition(
     return _pack(msg, compress)
 
 
-def _unpack_obs(msg: dict[str, Any], name: str, spec: WireSpec) -> Observation:
+def _unpack_obs(msg: dict[str, Any], name: str, spec: WireSpec, keep_half: bool) -> Observation:
     obs = _get(msg, name, dict)
     return Observation(
-        heightmap=_image(obs.get("heightmap"), f"{name}.heightmap", spec.heightmap_shape),
-        in_hand=_image(obs.get("in_hand"), f"{name}.in_hand", spec.in_hand_shape),
+        heightmap=_image(obs.get("heightmap"), f"{name}.heightmap", spec.heightmap_shape, keep_half),
+        in_hand=_image(obs.get("in_hand"), f"{name}.in_hand", spec.in_hand_shape, keep_half),
         holding=_get(obs, "holding", bool, f"{name}."),
     )
 
 
-def decode_transition(data: bytes, spec: WireSpec) -> TransitionMessage:
+def decode_transition(data: bytes, spec: WireSpec, keep_half: bool = False) -> TransitionMessage:
+    """Decode and validate; images are float32 unless ``keep_half`` leaves float16 ones as read-only float16
+    (the replay stores float16 anyway and skips two conversions per image)."""
     msg = _unpack(data, "transition")
     tr = Transition(
-        obs=_unpack_obs(msg, "obs", spec),
+        obs=_unpack_obs(msg, "obs", spec, keep_half),
         action=_action(msg.get("action"), "action", spec.action_sizes),
         reward=_float(msg, "reward"),
         done=_get(msg, "done", bool),
-        next_obs=_unpack_obs(msg, "next_obs", spec),
+        next_obs=_unpack_obs(msg, "next_obs", spec, keep_half),
         step_left=_int(msg, "step_left"),
         expert=_get(msg, "expert", bool),
     )

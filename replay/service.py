@@ -131,7 +131,7 @@ class ReplayService:
                         first = False
                     continue
                 try:
-                    msg = decode_transition(item, self.spec)
+                    msg = decode_transition(item, self.spec, keep_half=True)
                 except WireError as exc:
                     log.warning("replay log %s: skipping an undecodable record: %s", lg.dir, exc)
                     continue
@@ -178,7 +178,7 @@ class ReplayService:
         for key, data in items:
             sender = Keys.last_chunk(key)
             try:
-                msg = decode_transition(data, self.spec)
+                msg = decode_transition(data, self.spec, keep_half=True)
             except WireError as exc:
                 self._reject(sender, "malformed", str(exc))
                 continue

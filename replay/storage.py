@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.transition import Transition, TransitionBatch
+from common.transition import Observation, Transition, TransitionBatch
 from common.wire import WireSpec
 
 EXPERT, SELFPLAY = 0, 1
@@ -34,11 +34,13 @@ TABLE_NAMES = ("expert", "selfplay")
 
 @dataclass
 class _Stream:
-    """The last frame one actor incarnation left pending: the next_obs of its step ``t`` of ``episode``."""
+    """The frame one actor incarnation left pending: the next_obs of its step ``t`` of ``episode``, by slot
+    and as it arrived (comparing against the arrival arrays avoids a float16 conversion)."""
 
     episode: int
     t: int
     slot: int
+    obs: Observation
 
 
 def _grown(arr: np.ndarray, length: int) -> np.ndarray:
@@ -103,11 +105,13 @@ class Table:
         dead = np.unique(slots[self._ref[slots] == 0])
         self._free.extend(dead.tolist())
 
-    def _same_frame(self, slot: int, hm: np.ndarray, ih: np.ndarray, hold: bool) -> bool:
+    @staticmethod
+    def _same_obs(a: Observation, b: Observation) -> bool:
         return (
-            bool(self._hold[slot] == hold)
-            and np.array_equal(self._hm[slot], hm)
-            and np.array_equal(self._ih[slot], ih)
+            a.holding == b.holding
+            and a.heightmap.dtype == b.heightmap.dtype
+            and np.array_equal(a.heightmap, b.heightmap)
+            and np.array_equal(a.in_hand, b.in_hand)
         )
 
     # -- rows -------------------------------------------------------------------------------------------
@@ -164,29 +168,29 @@ class Table:
         self, tr: Transition, *, stream: tuple[str, int], episode: int, t: int, policy_version: int = 0
     ) -> int:
         """Insert one transition of ``stream`` = (actor, incarnation); returns its insert id."""
-        hm = np.asarray(tr.obs.heightmap, dtype=np.float16)
-        ih = np.asarray(tr.obs.in_hand, dtype=np.float16)
         pos = self._make_room(1)
         prev = self._streams.pop(stream, None)
         if (
             prev is not None
             and prev.episode == episode
             and prev.t + 1 == t
-            and self._same_frame(prev.slot, hm, ih, bool(tr.obs.holding))
+            and self._same_obs(prev.obs, tr.obs)
         ):
             obs_slot = prev.slot  # the stream's reference moves to this row
         else:
             if prev is not None:
                 self._decref(np.asarray([prev.slot]))
             obs_slot = int(self._alloc(1)[0])
-            self._hm[obs_slot], self._ih[obs_slot], self._hold[obs_slot] = hm, ih, bool(tr.obs.holding)
+            self._hm[obs_slot], self._ih[obs_slot] = tr.obs.heightmap, tr.obs.in_hand
+            self._hold[obs_slot] = bool(tr.obs.holding)
         next_slot = int(self._alloc(1)[0])
-        self._hm[next_slot] = np.asarray(tr.next_obs.heightmap, dtype=np.float16)
-        self._ih[next_slot] = np.asarray(tr.next_obs.in_hand, dtype=np.float16)
+        self._hm[next_slot], self._ih[next_slot] = tr.next_obs.heightmap, tr.next_obs.in_hand
         self._hold[next_slot] = bool(tr.next_obs.holding)
         if not tr.done:
             self._ref[next_slot] += 1
-            self._streams[stream] = _Stream(episode, t, next_slot)
+            nxt = tr.next_obs
+            kept = Observation(np.array(nxt.heightmap), np.array(nxt.in_hand), bool(nxt.holding))
+            self._streams[stream] = _Stream(episode, t, next_slot, kept)
         ident = self.head
         self._write_rows(
             pos,
