@@ -151,8 +151,8 @@ class Policy:
         self.amp = resolve_precision(precision or cfg.learner.precision)
         self.arch = arch_hash(cfg)
         self.nets = build_networks(cfg).to(self.device)
-        if self.device.type == "cpu" and self.amp is not None:
-            self.nets.use_channels_last()
+        if self.device.type == "cpu":
+            self.nets.use_channels_last()  # faster on CPU in fp32 and bf16 alike (measured 1.3-1.7× on q1)
         self.encoder = LevelEncoder(self.grid).to(self.device)
         self.in_hand_channels = in_hand_channels(cfg.env.action_space)
 
