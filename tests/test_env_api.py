@@ -164,3 +164,14 @@ def test_perlin_noise_option():
     diff = noisy - clean
     assert 0 < np.abs(diff).max() <= 0.005 * 1.5 and diff.std() > 1e-4
     e.close()
+
+
+def test_render_writes_scene_and_heightmap_png(tmp_path):
+    from PIL import Image
+
+    from actor.env.render import main
+
+    out = tmp_path / "scene.png"
+    assert main(["--task", "h2", "--seed", "0", "--out", str(out), "--goal"]) == 0
+    with Image.open(out) as img:
+        assert img.width > 2 * img.height > 600  # two panels side by side
