@@ -31,9 +31,11 @@ def _progress_fields(metrics: dict[str, float]) -> dict[str, float]:
     return out
 
 
-def configure_threads(cfg: Config) -> None:
+def configure_torch(cfg: Config) -> None:
+    """Thread count (``learner.threads``) and the torch seed (``run.seed``), so initial weights repeat."""
     if cfg.learner.threads > 0:
         torch.set_num_threads(cfg.learner.threads)
+    torch.manual_seed(cfg.run.seed)
 
 
 def pretrain(
@@ -49,7 +51,7 @@ def pretrain(
     the checkpoint ``out``. Returns a summary (steps, steps/s, last metrics, interrupted)."""
     if steps < 0:
         raise ValueError(f"--steps must be >= 0, got {steps}")
-    configure_threads(cfg)
+    configure_torch(cfg)
     header, data = load_expert(expert)
     if header["action_space"] != cfg.env.action_space:
         raise ValueError(

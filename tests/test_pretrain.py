@@ -1,0 +1,187 @@
+"""``asrse3 pretrain`` on real 2s expert data from ``asrse3 expert``: bit-for-bit resume, and learning.
+
+One module fixture generates 200 expert episodes (400 transitions: a pick and a place each) with the real
+deconstruction expert; the first 150 episodes train, the last 50 are held out.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import load_config
+from common.dataset import DatasetWriter, read_dataset
+from learner.agent import Agent, evaluate_chain
+from learner.batches import ExpertBatches, gather
+from learner.checkpoint import load_checkpoint, read_checkpoint
+from learner.optim import autocast
+from learner.pretrain import pretrain
+
+TRAIN_ROWS, HELD_OUT_ROWS = 300, 100
+RESUME_SET = [
+    "model.width=0.0625",
+    "learner.batch_size=4",
+    "learner.threads=1",
+    "learner.checkpoint_seconds=0",
+]
+RESUME_STEPS = 8
+
+
+def asrse3(*args: str, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "common.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        **kwargs,
+    )
+
+
+def _overrides(values: list[str]) -> list[str]:
+    return [arg for v in values for arg in ("--set", v)]
+
+
+@pytest.fixture(scope="module")
+def expert(tmp_path_factory) -> dict:
+    folder = tmp_path_factory.mktemp("expert")
+    full = folder / "all.ds"
+    proc = asrse3(
+        "expert", "--task", "2s", "--transitions", str(TRAIN_ROWS + HELD_OUT_ROWS), "--seed", "0",
+        "--out", str(full), "--json",
+    )  # fmt: skip
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    header, data = read_dataset(full)
+    assert len(data) == TRAIN_ROWS + HELD_OUT_ROWS and data.expert.all()
+    train = folder / "train.ds"
+    with DatasetWriter(train, {k: v for k, v in header.items() if k != "counts"}) as w:
+        w.append(data.index(slice(0, TRAIN_ROWS)))
+    return {"train": train, "held_out": data.index(slice(TRAIN_ROWS, None)), "all": data}
+
+
+def _params(path: Path) -> dict:
+    return read_checkpoint(path).agent
+
+
+def _assert_identical(a: dict, b: dict) -> None:
+    assert a["step"] == b["step"]
+    for part in ("nets", "target"):
+        for key in a[part]:
+            assert torch.equal(a[part][key], b[part][key]), f"{part}.{key} differs"
+    for oa, ob in zip(a["optimizers"], b["optimizers"], strict=True):
+        for pid, state in oa["state"].items():
+            for key, value in state.items():
+                assert torch.equal(value, ob["state"][pid][key]), f"Adam {pid}.{key} differs"
+
+
+def test_resume_after_sigterm_is_bit_for_bit(expert, tmp_path):
+    common = ["pretrain", "--expert", str(expert["train"]), *_overrides(RESUME_SET), "--json"]
+    straight = tmp_path / "straight.ckpt"
+    first = asrse3(*common, "--steps", str(RESUME_STEPS), "--out", str(straight))
+
+    split = tmp_path / "split.ckpt"
+    interrupted = asrse3(*common, "--steps", str(RESUME_STEPS), "--out", str(split))
+    deadline = time.monotonic() + 120
+    while not split.exists():  # checkpoint_seconds=0: a checkpoint after every step
+        assert interrupted.poll() is None and time.monotonic() < deadline, interrupted.stderr.read()
+        time.sleep(0.01)
+    interrupted.send_signal(signal.SIGTERM)
+    out, err = interrupted.communicate(timeout=120)
+    assert interrupted.returncode == 130, err
+    stopped = json.loads(out.strip().splitlines()[-1])
+    assert stopped["interrupted"] and 1 <= stopped["step"] < RESUME_STEPS
+    assert _params(split)["step"] == stopped["step"]
+
+    resumed = asrse3(*common, "--steps", str(RESUME_STEPS), "--out", str(split), "--resume")
+    out, err = resumed.communicate(timeout=180)
+    assert resumed.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["step"] == RESUME_STEPS and summary["steps_run"] == RESUME_STEPS - stopped["step"]
+    assert "pretrain " in err and "steps/s" in err and "ETA" in err  # the progress line
+
+    out, err = first.communicate(timeout=180)
+    assert first.returncode == 0, err
+    _assert_identical(_params(straight), _params(split))
+
+
+def test_resume_refuses_another_architecture(expert, tmp_path):
+    cfg = load_config(None, RESUME_SET)
+    ckpt = tmp_path / "a.ckpt"
+    pretrain(cfg, expert["train"], 1, ckpt, progress=False)
+    proc = asrse3(
+        "pretrain", "--expert", str(expert["train"]), *_overrides([*RESUME_SET, "model.width=0.125"]),
+        "--steps", "2", "--out", str(ckpt), "--resume",
+    )  # fmt: skip
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2
+    assert f"checkpoint '{ckpt}' is for arch" in err and "width=0.0625" in err and "width=0.125" in err
+
+
+def test_expert_batches_are_a_pure_function_of_seed_and_step(expert):
+    data = expert["all"]
+    a, b = ExpertBatches(data, 16, seed=3), ExpertBatches(data, 16, seed=3)
+    assert np.array_equal(a.indices(41), b.indices(41))
+    assert not np.array_equal(a.indices(41), a.indices(42))
+    assert not np.array_equal(a.indices(41), ExpertBatches(data, 16, seed=4).indices(41))
+    drawn = np.concatenate([a.indices(k) for k in range(200)])
+    assert drawn.min() == 0 and drawn.max() == len(data) - 1  # uniform over the whole table
+
+
+# -- learning ------------------------------------------------------------------------------------------------
+# width 0.25, not 0.125: at 0.125 the last U-Net block has 4 channels and with some seeds all of them die
+# (ReLU), leaving a constant q1 map; lr 0.001 (20× the default) so that 200 steps suffice.
+LEARN_SET = ["model.width=0.25", "learner.batch_size=8", "learner.lr=0.001", "learner.threads=1"]
+LEARN_STEPS = 200
+PLACE_EXACT_MIN = 0.25  # held-out place states whose q1 argmax is exactly the expert pixel
+NEAR_MIN = 0.6  # held-out states (picks and places) whose q1 argmax lies within NEAR_PX of the expert pixel
+NEAR_PX = 3
+
+
+@torch.no_grad()
+def q1_scores(agent: Agent, batch) -> dict[str, float]:
+    """Teacher-forced q1 argmax vs the expert pixel on held-out states (the selected pick/place head)."""
+    batch = gather(batch, np.arange(len(batch)))
+    t = agent._batch_tensors(batch)
+    with autocast(agent.device, agent.amp):
+        q1 = evaluate_chain(agent.nets, agent.encoder, t["hm"], t["ih"], t["g"], t["action"])[0]
+    top = q1.float().argmax(dim=1).numpy()
+    px, py = np.divmod(top, agent.grid.size)
+    distance = np.maximum(np.abs(px - batch.action[:, 0]), np.abs(py - batch.action[:, 1]))
+    place = batch.holding
+    return {
+        "place_exact": float((distance[place] == 0).mean()),
+        "pick_near": float((distance[~place] <= NEAR_PX).mean()),
+        "near": float((distance <= NEAR_PX).mean()),
+    }
+
+
+def test_pretraining_learns_the_expert_pixel(expert, tmp_path):
+    """Measured here (seeds 0–2): place_exact 0.40–0.66, near 0.75–0.80 after 200 steps. Chance for the exact
+    pixel is 1/8100, for a 7×7 window 49/8100 = 0.6 %: with 50 held-out places P(≥ 13 exact by chance) is
+    about 1e-39, and P(≥ 60 of 100 within 3 px) about 1e-100. The untrained network (same seed) is checked
+    to score low too, so the pass comes from training, not from a lucky init or a "highest pixel" bias.
+    (Picks are ambiguous, either of the two blocks is right, so only the window score counts them.)"""
+    cfg = load_config(None, LEARN_SET)
+    held_out = expert["held_out"]
+    torch.manual_seed(cfg.run.seed)
+    before = q1_scores(Agent(cfg), held_out)
+    ckpt = tmp_path / "learn.ckpt"
+    summary = pretrain(cfg, expert["train"], LEARN_STEPS, ckpt, progress=False)
+    assert summary["step"] == LEARN_STEPS and not summary["interrupted"]
+    agent = Agent(cfg)
+    agent.load_state_dict(load_checkpoint(ckpt, cfg).agent)
+    after = q1_scores(agent, held_out)
+    print(f"held-out q1 before {before}, after {after}, {summary['steps_per_s']:.2f} steps/s")
+    assert before["place_exact"] < 0.1 and before["near"] < 0.3
+    assert after["place_exact"] >= PLACE_EXACT_MIN, after
+    assert after["near"] >= NEAR_MIN, after
