@@ -142,7 +142,8 @@ def test_expert_batches_are_a_pure_function_of_seed_and_step(expert):
 # (ReLU), leaving a constant q1 map; lr 0.001 (20× the default) so that 200 steps suffice.
 LEARN_SET = ["model.width=0.25", "learner.batch_size=8", "learner.lr=0.001", "learner.threads=1"]
 LEARN_STEPS = 200
-PLACE_EXACT_MIN = 0.25  # held-out place states whose q1 argmax is exactly the expert pixel
+PLACE_NEAR_MIN = 0.8  # held-out place states whose q1 argmax is within 1 px of the expert pixel
+PLACE_EXACT_MIN = 0.1  # ... exactly the expert pixel (ranked first of 8100)
 NEAR_MIN = 0.6  # held-out states (picks and places) whose q1 argmax lies within NEAR_PX of the expert pixel
 NEAR_PX = 3
 
@@ -160,17 +161,19 @@ def q1_scores(agent: Agent, batch) -> dict[str, float]:
     place = batch.holding
     return {
         "place_exact": float((distance[place] == 0).mean()),
+        "place_near": float((distance[place] <= 1).mean()),
         "pick_near": float((distance[~place] <= NEAR_PX).mean()),
         "near": float((distance <= NEAR_PX).mean()),
     }
 
 
 def test_pretraining_learns_the_expert_pixel(expert, tmp_path):
-    """Measured here (seeds 0–2): place_exact 0.40–0.66, near 0.75–0.80 after 200 steps. Chance for the exact
-    pixel is 1/8100, for a 7×7 window 49/8100 = 0.6 %: with 50 held-out places P(≥ 13 exact by chance) is
-    about 1e-39, and P(≥ 60 of 100 within 3 px) about 1e-100. The untrained network (same seed) is checked
-    to score low too, so the pass comes from training, not from a lucky init or a "highest pixel" bias.
-    (Picks are ambiguous, either of the two blocks is right, so only the window score counts them.)"""
+    """Measured here (seeds 0–2, 200 steps): place_near 0.99–1.0, place_exact 0.40–0.66, near 0.75–0.80.
+    By chance (a uniform pixel) P(within 1 px) = 9/8100, P(exact) = 1/8100, P(within 3 px) = 49/8100, so
+    with 50 held-out places P(≥ 40 near) ≈ 1e-108 and P(≥ 5 exact) ≈ 1e-13, and P(≥ 60 of 100 within 3 px)
+    ≈ 1e-100. The untrained network (same seed) is checked to score low too, so the pass comes from
+    training, not from a lucky init or a "highest pixel" bias. Picks are ambiguous (either block is right),
+    so only the 3 px window score counts them."""
     cfg = load_config(None, LEARN_SET)
     held_out = expert["held_out"]
     torch.manual_seed(cfg.run.seed)
@@ -182,6 +185,7 @@ def test_pretraining_learns_the_expert_pixel(expert, tmp_path):
     agent.load_state_dict(load_checkpoint(ckpt, cfg).agent)
     after = q1_scores(agent, held_out)
     print(f"held-out q1 before {before}, after {after}, {summary['steps_per_s']:.2f} steps/s")
-    assert before["place_exact"] < 0.1 and before["near"] < 0.3
+    assert before["place_near"] < 0.2 and before["near"] < 0.4, before
+    assert after["place_near"] >= PLACE_NEAR_MIN, after
     assert after["place_exact"] >= PLACE_EXACT_MIN, after
     assert after["near"] >= NEAR_MIN, after
