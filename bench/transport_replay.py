@@ -75,20 +75,20 @@ def episode(rng: np.random.Generator, expert: bool = False) -> list[Transition]:
     ]
 
 
-def publisher(port: int, run: str, ident: int, start: float, seconds: float, out) -> None:
+def publisher(port: int, run: str, ident: int, go, stop, out) -> None:
     session = open_session(TransportConfig(connect=[f"tcp/127.0.0.1:{port}"]))
     sender = TransitionSender(session, Keys(run), f"bench{ident}", int(time.time()), outbox_size=1024)
     eps = [episode(np.random.default_rng(ident * 100 + i)) for i in range(4)]
-    while time.time() < start:
-        time.sleep(0.001)
+    out.put(("ready", ident))
+    go.wait()
     sent, e = 0, 0
-    while time.time() < start + seconds:
+    while not stop.is_set():
         for t, tr in enumerate(eps[e % len(eps)]):
             sender.send(tr, episode=e, t=t)
             sent += 1
         e += 1
     sender.flush(timeout=30.0)
-    out.put((ident, sent, sender.unacked))
+    out.put(("done", sent, sender.unacked))
     sender.close()
     session.close()
 
@@ -125,19 +125,18 @@ def bench_ingest(counts: list[int], seconds: float) -> list[dict]:
         replay_stats(stats_sub, timeout=30.0)
         ctx = mp.get_context("spawn")
         for n in counts:
-            out = ctx.Queue()
-            start = time.time() + 3.0 + 0.3 * n  # time for the processes to start and connect
-            procs = [
-                ctx.Process(target=publisher, args=(port, run, i, start, seconds, out)) for i in range(n)
-            ]
+            out, go, stop = ctx.Queue(), ctx.Event(), ctx.Event()
+            procs = [ctx.Process(target=publisher, args=(port, run, i, go, stop, out)) for i in range(n)]
             for p in procs:
                 p.start()
-            while time.time() < start:
-                time.sleep(0.01)
+            for _ in procs:
+                out.get(timeout=300)  # every publisher connected and ready
+            go.set()
+            time.sleep(0.5)  # past the start-up transient
             before = replay_stats(stats_sub)["inserted"]["selfplay"]
             t0 = time.monotonic()
             latencies = []
-            while time.time() < start + seconds:
+            while time.monotonic() < t0 + seconds:
                 q0 = time.perf_counter()
                 reply = request_batch(session, keys, SPEC, 32, "selfplay", timeout=5.0)
                 if isinstance(reply, BatchMessage):
@@ -146,6 +145,7 @@ def bench_ingest(counts: list[int], seconds: float) -> list[dict]:
                     time.sleep(0.01)
             after = replay_stats(stats_sub)["inserted"]["selfplay"]
             dt = time.monotonic() - t0
+            stop.set()
             results = [out.get(timeout=120) for _ in procs]
             for p in procs:
                 p.join(timeout=30)

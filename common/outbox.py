@@ -32,7 +32,10 @@ from common.wire import WireError, decode_ack, encode_transition
 
 
 class Outbox:
-    """Unacknowledged payloads by sequence number, oldest first, with their last send time."""
+    """Unacknowledged payloads by sequence number, oldest first, with their last send time.
+
+    A payload is resent ``resend_seconds`` after it was sent, then with exponential backoff (×2 per resend,
+    up to ×16): when the replay is merely slow, resending everything would only deepen its queue."""
 
     def __init__(self, capacity: int, resend_seconds: float) -> None:
         if capacity < 1:
@@ -41,7 +44,7 @@ class Outbox:
             raise ValueError(f"outbox resend_seconds must be > 0, got {resend_seconds}")
         self.capacity = capacity
         self.resend_seconds = resend_seconds
-        self._items: OrderedDict[int, tuple[bytes, float]] = OrderedDict()
+        self._items: OrderedDict[int, tuple[bytes, float, int]] = OrderedDict()  # payload, sent, resends
         self.resent = 0
         self.acked = 0
 
@@ -55,7 +58,7 @@ class Outbox:
     def add(self, seq: int, payload: bytes, now: float) -> None:
         if self.full:
             raise ValueError(f"outbox is full ({self.capacity} unacknowledged transitions)")
-        self._items[seq] = (payload, now)
+        self._items[seq] = (payload, now, 0)
 
     def ack(self, seqs: list[int]) -> int:
         """Forget the acknowledged sequence numbers; returns how many were pending."""
@@ -67,15 +70,15 @@ class Outbox:
         return n
 
     def due(self, now: float) -> list[tuple[int, bytes]]:
-        """Payloads unacknowledged for ``resend_seconds``; their send time is reset to ``now``."""
+        """Payloads whose resend time has come; their send time is reset to ``now``."""
         out = []
-        for seq, (payload, sent) in self._items.items():
-            if now - sent >= self.resend_seconds:
-                out.append((seq, payload))
-        for seq, payload in out:
-            self._items[seq] = (payload, now)
+        for seq, (payload, sent, resends) in self._items.items():
+            if now - sent >= self.resend_seconds * 2 ** min(resends, 4):
+                out.append((seq, payload, resends))
+        for seq, payload, resends in out:
+            self._items[seq] = (payload, now, resends + 1)
         self.resent += len(out)
-        return out
+        return [(seq, payload) for seq, payload, _ in out]
 
     def pending(self) -> list[int]:
         return list(self._items)

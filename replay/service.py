@@ -17,7 +17,9 @@ Threads, none of which blocks a Zenoh callback (callbacks only enqueue):
 
 Restart: the tables are rebuilt from the segment logs (``<storage>/expert``, never pruned, and
 ``<storage>/selfplay``, pruned to ``selfplay_capacity`` records) after the expert dataset, so every
-acknowledged transition is back exactly once; delivery state and insert counters come back with them.
+acknowledged transition is back exactly once: a record is logged only when its (actor, incarnation, seq) is
+new, so records are unique and restore inserts them all; the delivery state is the segment headers'
+snapshots plus those records, and the insert counters come back with them. Rejected counts restart at 0.
 """
 
 from __future__ import annotations

@@ -63,10 +63,10 @@ def synthetic(actor_idx: int, seq: int) -> Transition:
 
 
 def publish(
-    port: int, run: str, actor_idx: int, n: int, faults: tuple[float, float], delay: float, out
+    port: int, run: str, actor_idx: int, n: int, faults: tuple[float, float], delay: float, out, mode: str
 ) -> None:
     """A publisher process: send ``n`` transitions through a TransitionSender with faults, wait for acks."""
-    session = open_session(TransportConfig(connect=[f"tcp/127.0.0.1:{port}"]))
+    session = open_session(TransportConfig(mode=mode, connect=[f"tcp/127.0.0.1:{port}"]))
     fault = Faults(drop=faults[0], duplicate=faults[1], seed=actor_idx)
     sender = TransitionSender(
         session, Keys(run), f"actor{actor_idx}", 1, outbox_size=32, resend_seconds=0.3, faults=fault
@@ -81,17 +81,23 @@ def publish(
 
 
 class Replay:
-    """A replay subprocess (``asrse3 replay``) plus a test-side Zenoh session connected to it."""
+    """A replay subprocess (``asrse3 replay``) plus a test-side Zenoh session connected to it.
 
-    def __init__(self, tmp: Path) -> None:
-        self.port = free_port()
+    Peer mode listening on ``port`` by default; with ``router_port`` all three are clients of that router.
+    """
+
+    def __init__(self, tmp: Path, router_port: int | None = None) -> None:
+        self.port = router_port or free_port()
+        self.mode = "client" if router_port else "peer"
         self.run = f"t{self.port}"
         self.keys = Keys(self.run)
         self.storage = tmp / "replay"
         self.config = tmp / "run.yaml"
+        endpoint = f"tcp/127.0.0.1:{self.port}"
+        transport = {"mode": "client", "connect": [endpoint]} if router_port else {"listen": [endpoint]}
         cfg = {
             "run": {"name": self.run},
-            "transport": {"listen": [f"tcp/127.0.0.1:{self.port}"]},
+            "transport": transport,
             "replay": {"storage_dir": str(self.storage), "min_size": 1, "selfplay_capacity": 1000},
         }
         self.config.write_text(yaml.safe_dump(cfg))
@@ -104,7 +110,9 @@ class Replay:
         cmd = [sys.executable, "-m", "common.cli", "replay", "--config", str(self.config)]
         self.proc = subprocess.Popen(cmd, stdout=self.log.open("a"), stderr=subprocess.STDOUT)
         if self.session is None:
-            self.session = open_session(TransportConfig(connect=[f"tcp/127.0.0.1:{self.port}"]))
+            self.session = open_session(
+                TransportConfig(mode=self.mode, connect=[f"tcp/127.0.0.1:{self.port}"])
+            )
             self.stats_sub = QueueSubscriber(self.session, self.keys.stats("replay", 0))
         self.wait_alive()
 
@@ -165,7 +173,7 @@ def start_publishers(replay: Replay, counts: list[int], faults: tuple[float, flo
     ctx = mp.get_context("spawn")
     out = ctx.Queue()
     procs = [
-        ctx.Process(target=publish, args=(replay.port, replay.run, i, n, faults, delay, out))
+        ctx.Process(target=publish, args=(replay.port, replay.run, i, n, faults, delay, out, replay.mode))
         for i, n in enumerate(counts)
     ]
     for p in procs:
@@ -265,3 +273,26 @@ def test_rogue_messages_are_rejected_and_counted(replay):
     procs, out = start_publishers(replay, [10], faults=(0.0, 0.0))  # a new incarnation would be 1 again:
     assert finish(procs, out)[0][1]  # the same ids are duplicates, acked and not stored twice
     assert replay.stats()["sizes"]["selfplay"] == 40
+
+
+def test_through_a_router_in_client_mode(tmp_path):
+    """The multi-host layout: `asrse3 router`, replay and actor as clients of it."""
+    port = free_port()
+    router = subprocess.Popen(
+        [sys.executable, "-m", "common.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    replay = Replay(tmp_path, router_port=port)
+    try:
+        time.sleep(1.0)
+        replay.start()
+        procs, out = start_publishers(replay, [25], faults=(0.1, 0.1))
+        assert finish(procs, out)[0][1]
+        assert replay.stats()["sizes"]["selfplay"] == 25
+        check_batch(replay, {0: 25})
+        replay.stop()
+    finally:
+        replay.close()
+        router.terminate()
+        assert router.wait(timeout=20) == 0

@@ -247,3 +247,18 @@ def test_stats_and_control():
     assert decode_control(encode_control("pause", "actor")).command == "pause"
     with pytest.raises(ValueError, match="control command"):
         encode_control("explode")
+
+
+def test_outbox_resends_with_backoff_and_forgets_acked():
+    from common.outbox import Outbox
+
+    box = Outbox(capacity=3, resend_seconds=1.0)
+    for seq in range(3):
+        box.add(seq, b"p%d" % seq, now=0.0)
+    assert box.full and box.due(0.5) == []
+    with pytest.raises(ValueError, match="full"):
+        box.add(3, b"p3", now=0.0)
+    assert box.ack([1, 7]) == 1 and box.pending() == [0, 2]
+    assert [s for s, _ in box.due(1.0)] == [0, 2]
+    assert box.due(2.5) == [] and [s for s, _ in box.due(3.0)] == [0, 2]  # second resend after 2 s
+    assert box.resent == 4
