@@ -47,6 +47,17 @@ class BlockEnv:
         self._channels = in_hand_channels(cfg.action_space)
         self._obs: Observation | None = None
 
+    def restart(self, seed: int) -> None:
+        """Become the env ``make`` would return for ``seed``, reusing this pybullet client: the world is
+        rebuilt from scratch (``World.rebuild``) and the generator reseeded, so what follows is identical,
+        bit for bit, to a fresh env's, whatever this env did before."""
+        self.world.rebuild()
+        self.gripper = Gripper(self.world, self.cfg)
+        self.rng = np.random.default_rng(seed)
+        self.objects = []
+        self.steps = 0
+        self._obs = None
+
     @property
     def holding(self) -> SimObject | None:
         return self.gripper.holding

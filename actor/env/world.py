@@ -41,7 +41,11 @@ class World:
     def __init__(self, cfg: EnvConfig) -> None:
         self.cfg = cfg
         self.client = p.connect(p.DIRECT)
-        c = self.client
+        self._build()
+
+    def _build(self) -> None:
+        """Physics settings, the floor and the cameras of an empty simulation."""
+        cfg, c = self.cfg, self.client
         p.setGravity(0.0, 0.0, cfg.gravity, physicsClientId=c)
         p.setPhysicsEngineParameter(
             fixedTimeStep=cfg.time_step,
@@ -65,6 +69,15 @@ class World:
         self._persistent: set[int] = {self.plane}
         self.static_bodies: list[int] = []
         self._setup_heightmap_camera()
+
+    def rebuild(self) -> None:
+        """Empty the simulation (``resetSimulation``) and set the world up again in the same client.
+
+        The result does not depend on what ran before: it is the state of a freshly connected World,
+        about 20 ms cheaper than a new client. Bodies of the caller (the gripper) must be created again.
+        """
+        p.resetSimulation(physicsClientId=self.client)
+        self._build()
 
     # -- bodies -------------------------------------------------------------------------------------
     def keep(self, body: int) -> None:
