@@ -125,6 +125,26 @@ def test_same_seed_same_observations():
     other.close()
 
 
+@pytest.mark.parametrize("task", ["h3", "ramp-h2"])
+def test_restart_equals_a_fresh_env(task):
+    def run(e):  # noqa: ANN001, ANN202
+        obs = [e.reset()]
+        for i in (2, 0):
+            obs.append(e.step(_pick_action(e, i) if e.holding is None else _place_on_action(e, i))[0])
+        return obs
+
+    fresh = make(task, seed=11)
+    want = run(fresh)
+    fresh.close()
+    reused = make(task, seed=5)
+    run(reused)  # some history, then a restart must forget it
+    reused.restart(11)
+    for a, b in zip(want, run(reused), strict=True):
+        np.testing.assert_array_equal(a.heightmap, b.heightmap)
+        np.testing.assert_array_equal(a.in_hand, b.in_hand)
+    reused.close()
+
+
 def test_reset_goal_is_a_success_state():
     e = make("h4", seed=0)
     obs = e.reset_goal()

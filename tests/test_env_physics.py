@@ -135,3 +135,14 @@ def test_misaligned_place_topples(world):
     gripper.place(Pose(0.55, 0.022, 0.046, 0.0))  # 2.2 cm off: the centre of mass overhangs the edge
     world.settle(480)
     assert object_pose(world.client, a)[0][2] < 0.03  # fell off
+
+
+def test_squeezing_two_stacked_objects_holds_the_upper_one(world):
+    gripper = Gripper(world, world.cfg)
+    lower = _spawn(world, "cube", 0.5, 0.0)
+    rng, size = np.random.default_rng(0), (0.03, 0.03, 0.012)
+    upper = spawn_object(world.client, "random_brick", (0.5, 0.0, 0.0365), UPRIGHT, rng, world.cfg, size=size)
+    world.settle(240)
+    # top − 1.5 cm puts the finger tips 3 mm below the lower cube's top: the jaws squeeze both.
+    held, _ = gripper.pick(Pose(0.5, 0.0, 0.042 - 0.015, 0.0), [lower, upper])
+    assert held is upper

@@ -166,13 +166,20 @@ class Gripper:
         return steps
 
     def _gripped_object(self, objects: list[SimObject], axis: np.ndarray) -> SimObject | None:
-        """The object both fingers touch with normals along the closing axis, if any."""
-        touched = []
+        """The object both fingers touch with normals along the closing axis, if any; when the jaws
+        squeeze two (a short shape on another), the one whose grip contacts are highest: it is the one
+        between the pads, the other only touches the finger tips."""
+        heights: list[dict[int, list[float]]] = []
         for link in (0, 1):
             pts = p.getContactPoints(bodyA=self.body, linkIndexA=link, physicsClientId=self.client)
-            touched.append({pt[2] for pt in pts if abs(float(np.dot(pt[7], axis))) >= NORMAL_ALIGNMENT})
-        both = touched[0] & touched[1]
-        return next((o for o in objects if o.body in both), None)
+            found: dict[int, list[float]] = {}
+            for pt in pts:
+                if abs(float(np.dot(pt[7], axis))) >= NORMAL_ALIGNMENT:
+                    found.setdefault(pt[2], []).append(pt[5][2])
+            heights.append(found)
+        both = {b: np.mean(heights[0][b] + heights[1][b]) for b in heights[0].keys() & heights[1].keys()}
+        gripped = [o for o in objects if o.body in both]
+        return max(gripped, key=lambda o: both[o.body]) if gripped else None
 
     # -- primitives ---------------------------------------------------------------------------------
     def pick(self, pose: Pose, objects: list[SimObject]) -> tuple[SimObject | None, int]:
