@@ -146,6 +146,7 @@ class ExpertConfig:
     place_border: float = 0.06  # m, placed objects stay this far inside the workspace border
     place_clearance: float = 0.081  # m, xy distance of a placed object from every other object
     place_clearance_min: float = 0.075  # m, the same when no spot has place_clearance (crowded floors)
+    place_border_min: float = 0.005  # m, last resort: the object's footprint stays this far inside
     place_tries: int = 500  # random floor positions drawn per PLACE (none free: the episode is dropped)
     place_lookahead: int = 32  # free spots checked for leaving room for the objects still to place
     separation: float = 0.072  # m, done when every pair of objects is this far apart (xy)

@@ -59,6 +59,9 @@ def _pairwise_xy(pos: np.ndarray) -> np.ndarray:
     return d
 
 
+SEPARATION_MARGIN = 0.002  # m, the tightest placement clearance exceeds the done separation by this
+
+
 def separated(pos: np.ndarray, distance: float) -> bool:
     """Whether every pair of objects is at least ``distance`` apart in x-y (the scattered end state)."""
     return len(pos) < 2 or bool(_pairwise_xy(pos).min() >= distance)
@@ -89,19 +92,24 @@ def pick_target(env: Any, cfg: ExpertConfig) -> int:
     return int(np.argmax(z))
 
 
-def pick_action(env: Any, target: int, heightmap: np.ndarray) -> np.ndarray:
-    """Grid action that grasps object ``target`` at its centre, jaws across its narrow side."""
+def pick_action(env: Any, target: int) -> np.ndarray:
+    """Grid action that grasps object ``target`` at its centre, jaws across its narrow side.
+
+    6-DOF: the gripper is tilted to the object's up axis and its tool point goes ``pick_z_offset`` below
+    the object's top along that axis, as the x-y-θ heuristic does straight down; on a slope the heightmap
+    window's maximum is the object's upper edge, which would put the grasp too high.
+    """
     client = env.world.client
     obj = env.objects[target]
     pos, quat = env.object_poses()[target]
     theta = grasp_yaw(client, obj)
     if env.grid.action_space == "xyt":
         return env.grid.from_pose(Pose(float(pos[0]), float(pos[1]), 0.0, theta))
-    px, py = env.grid.xy_to_pixel(pos[0], pos[1])
-    z = env.heuristic_z(heightmap, int(px), int(py), "pick")
     up = np.asarray(p.getMatrixFromQuaternion(quat)).reshape(3, 3)[:, 2]
-    phi, psi = tilt_for_normal(up if up[2] > 0 else -up, theta)
-    return env.grid.from_pose(Pose(float(pos[0]), float(pos[1]), float(z), theta, phi, psi))
+    up = up if up[2] > 0 else -up
+    tool = pos + (obj.half_extents[2] - env.cfg.pick_z_offset) * up
+    phi, psi = tilt_for_normal(up, theta)
+    return env.grid.from_pose(Pose(float(tool[0]), float(tool[1]), float(tool[2]), theta, phi, psi))
 
 
 def _packable(near: np.ndarray, alive: np.ndarray, limit: int) -> int:
@@ -133,22 +141,36 @@ def place_action(env: Any, cfg: ExpertConfig, held: int, hang: float) -> np.ndar
 
     Free floor: ``cfg.place_border`` inside the workspace, ``cfg.place_clearance`` from every other object,
     wholly on the strip or on one board for a ramp task; on a board the gripper is tilted to the board plane
-    (6-DOF only). ``hang`` = how far below the gripper point the held object's bottom hangs (6-DOF z).
+    (6-DOF only). A crowded floor (h4, 5h1, the narrow strips and boards of ramp tasks) relaxes first the
+    clearance to ``cfg.place_clearance_min``, then the border to the object's own footprint plus
+    ``cfg.place_border_min`` (the whole object stays in view), then the clearance to just over the done
+    separation. ``hang`` = how far below the gripper point
+    the held object's bottom hangs (6-DOF z).
     """
     e = env.cfg
     pos = np.delete(_positions(env), held, axis=0)
-    lo = np.array([e.workspace_x[0], e.workspace_y[0]]) + cfg.place_border
-    hi = np.array([e.workspace_x[1], e.workspace_y[1]]) - cfg.place_border
-    xy = env.rng.uniform(lo, hi, size=(cfg.place_tries, 2))
+    radius = max(env.objects[held].half_extents[:2])
+    tight = min(cfg.place_border, radius + cfg.place_border_min)
+    lo = np.array([e.workspace_x[0], e.workspace_y[0]])
+    hi = np.array([e.workspace_x[1], e.workspace_y[1]])
+    xy = env.rng.uniform(lo + tight, hi - tight, size=(cfg.place_tries, 2))
+    border = np.minimum(xy - lo, hi - xy).min(axis=1)
     gap = np.linalg.norm(xy[:, None, :] - pos[None, :, :2], axis=-1).min(axis=1) if len(pos) else np.inf
     fits = np.ones(len(xy), dtype=bool)
     ramp = env.ramp
     if ramp is not None:
-        fits = ramp.fits(xy, max(env.objects[held].half_extents[:2]))
-    ok = fits & (gap >= cfg.place_clearance)
-    if not ok.any():  # a crowded floor (h4): settle for less room, still more than the done separation
-        ok = fits & (gap >= cfg.place_clearance_min)
-    if not ok.any():
+        fits = ramp.fits(xy, radius)
+    tiers = (
+        (cfg.place_border, cfg.place_clearance),
+        (cfg.place_border, cfg.place_clearance_min),
+        (tight, cfg.place_clearance_min),
+        (tight, cfg.separation + SEPARATION_MARGIN),
+    )
+    for min_border, clearance in tiers:
+        ok = fits & (gap >= clearance) & (border >= min_border)
+        if ok.any():
+            break
+    else:
         return None
     free = xy[ok]
     near = np.linalg.norm(free[:, None] - free[None], axis=-1) < cfg.place_clearance
@@ -175,7 +197,7 @@ def deconstruct(env: Any, cfg: ExpertConfig) -> Deconstruction:
         before = _positions(env)
         if env.holding is None:
             target = pick_target(env, cfg)
-            action, primitive = pick_action(env, target, obs.heightmap), "pick"
+            action, primitive = pick_action(env, target), "pick"
             bottom = p.getAABB(env.objects[target].body, physicsClientId=env.world.client)[0][2]
         else:
             action, primitive = place_action(env, cfg, target, hang), "place"
