@@ -1,6 +1,7 @@
 """Env throughput with the deconstruction expert, one process: steps/s, validity, sim steps, wall split.
 
     python bench/env_throughput.py --tasks 4s h4 --episodes 20 [--action-space xyt] [--seed 0]
+        [--env approach_steps=20 lift_steps=12]   # EnvConfig overrides, to compare settings
 
 Per task: env steps per second of wall time (episode setup included: a fresh env and its goal structure
 per episode, as the generator does), the same over step time only, the valid-episode rate, mean
@@ -27,8 +28,20 @@ from common.config import EnvConfig, ExpertConfig
 DEFAULT_TASKS = ("2s", "4s", "4h1", "5h1", "h2", "h3", "h4", "imdis", "imran", "imh2", "imh3")
 
 
-def bench_task(task: str, action_space: str, episodes: int, seed: int) -> dict:
-    env_cfg = dataclasses.replace(EnvConfig(), task=task, action_space=action_space)
+def parse_overrides(items: list[str]) -> dict:
+    """``KEY=VALUE`` pairs as EnvConfig overrides, each VALUE parsed as the field's current type."""
+    defaults = EnvConfig()
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not hasattr(defaults, key):
+            raise ValueError(f"--env: expected FIELD=VALUE with an EnvConfig field, got {item!r}")
+        out[key] = type(getattr(defaults, key))(value)
+    return out
+
+
+def bench_task(task: str, action_space: str, episodes: int, seed: int, overrides: dict | None = None) -> dict:
+    env_cfg = dataclasses.replace(EnvConfig(), task=task, action_space=action_space, **(overrides or {}))
     results = [run_episode(task, env_cfg, ExpertConfig(), seed, k) for k in range(episodes)]
     steps = sum(r.env_steps for r in results)
     seconds = sum(r.seconds for r in results)
@@ -60,7 +73,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="bench/out")
+    ap.add_argument("--env", nargs="*", default=[], metavar="FIELD=VALUE", help="EnvConfig overrides")
     args = ap.parse_args(argv)
+    overrides = parse_overrides(args.env)
     rows = []
     print(
         f"{'task':<10}{'steps/s':>9}{'step-only':>10}{'valid':>8}{'sim/pick':>10}{'sim/place':>10}"
@@ -68,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     for task in args.tasks:
         start = time.perf_counter()
-        row = bench_task(task, args.action_space, args.episodes, args.seed)
+        row = bench_task(task, args.action_space, args.episodes, args.seed, overrides)
         row["wall_s"] = time.perf_counter() - start
         rows.append(row)
         split = "/".join(f"{100 * row['split'].get(k, 0.0):.0f}%" for k in ("physics", "render", "python"))
@@ -80,7 +95,12 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"env_throughput_{args.action_space}.json"
-    meta = {"machine": platform.node(), "processor": platform.processor(), "episodes": args.episodes}
+    meta = {
+        "machine": platform.node(),
+        "processor": platform.processor(),
+        "episodes": args.episodes,
+        "env_overrides": overrides,
+    }
     path.write_text(json.dumps({"meta": meta, "results": rows}, indent=2))
     print(f"wrote {path}")
     return 0
