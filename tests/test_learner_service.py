@@ -4,14 +4,15 @@ The test process plays the actors' part: it watches ``weights``, ``stats/learner
 asks ``weights/latest``, publishes self-play transitions and finally a ``control`` stop. Checked: pretraining
 batches flow; the learner waits at the end of pretraining while the replay answers *retry* (no self-play data
 yet) and trains on once transitions arrive; weights come with growing versions and load into a Policy; a
-checkpoint appears in the run folder; a control stop writes a final checkpoint; ``--resume`` continues the
-step count and the weight versions.
+checkpoint appears in the run folder; losses reach the Rerun recording; a control stop writes a final
+checkpoint; ``--resume`` continues the step count and the weight versions.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -95,6 +96,7 @@ run: {{name: svc, out_dir: {tmp_path}/runs}}
 model: {{width: 0.0625}}
 learner: {{batch_size: 4, pretrain_steps: {PRETRAIN_STEPS}, weights_every: 2, checkpoint_seconds: 1.0, threads: 1}}
 replay: {{min_size: 4, storage_dir: {tmp_path}/replay}}
+viz: {{enabled: true, save: {tmp_path}/run.rrd}}
 """
     )
     expert = tmp_path / "expert.ds"
@@ -112,6 +114,7 @@ replay: {{min_size: 4, storage_dir: {tmp_path}/replay}}
         "keys": Keys(cfg.run.name),
         "expert": expert,
         "run_dir": tmp_path / "runs" / "svc",
+        "rrd": tmp_path / "run.learner-0.rrd",
         "procs": procs,
     }
     for p in procs:
@@ -191,6 +194,13 @@ def test_learner_service_over_zenoh_with_the_replay(setup):
     assert saved.counters["step"] == summary["step"] >= PRETRAIN_STEPS + 6
     assert saved.counters["version"] == summary["version"]
     _wait("the liveliness token to vanish", lambda: not alive(), [], timeout=20)
+    rerun = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    printed = subprocess.run(
+        [rerun, "rrd", "print", str(setup["rrd"])], capture_output=True, text=True, timeout=60
+    )
+    assert printed.returncode == 0, printed.stderr
+    for entity in ("learner/loss/td/q1", "learner/loss/sdqfd/q2", "learner/loss/total", "learner/td_error"):
+        assert entity in printed.stdout
 
     # resume: the step count and the weight versions continue
     resumed = _start("learner", *setup["learner_args"], "--resume", str(ckpt))
