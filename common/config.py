@@ -54,9 +54,9 @@ class EnvConfig:
     # Floating gripper (ENVIRONMENTS.md §2; env-core engineer)
     gripper_open_width: float = 0.065  # m between the open jaws (random shapes are up to 4.9 cm wide)
     approach_distance: float = 0.1  # m from the pre-pose to the pose, along the approach axis
-    approach_steps: int = 30  # simulated approach / descent, decelerating to the pose
+    approach_steps: int = 20  # simulated approach / descent, decelerating to the pose
     close_steps: int = 25  # cap; closing ends early when the fingers stall
-    lift_steps: int = 20
+    lift_steps: int = 12
     finger_speed: float = 0.5  # m/s per finger
     grip_force: float = 5.0  # N per finger
     gripper_max_force: float = 500.0  # N of the constraints that move the gripper and hold the grasp
