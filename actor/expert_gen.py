@@ -158,9 +158,14 @@ def generate(
             next_episode = result.episode + 1
             env_steps += result.env_steps
             if result.batch is not None:
-                valid += 1
-                rows += len(result.batch)
-                writer.append(result.batch, meta={"episodes": 1, "next_episode": next_episode})
+                # Ctrl-C waits until the chunk is written, so the summary counts exactly what the file holds.
+                signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+                try:
+                    writer.append(result.batch, meta={"episodes": 1, "next_episode": next_episode})
+                    valid += 1
+                    rows += len(result.batch)
+                finally:
+                    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
             progress.update(rows, **_progress_fields(next_episode - tried0, valid - valid0))
     except KeyboardInterrupt:
         interrupted = True
