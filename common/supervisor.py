@@ -33,6 +33,8 @@ from common.keys import Keys
 from common.progress import Progress
 
 MAX_RESTARTS = 5
+# On one host the actors yield the CPU to the learner: with few cores, full-speed actors would starve it.
+ACTOR_NICE = 10
 VIEWER_GRPC = "rerun+http://127.0.0.1:9876/proxy"
 
 
@@ -49,6 +51,7 @@ class Role:
     name: str  # "replay", "learner", "actor-3"
     argv: list[str]
     log_path: Path
+    nice: int = 0
     proc: subprocess.Popen | None = None
     incarnation: int = 0
     restarts: int = 0
@@ -66,6 +69,8 @@ class Role:
             stdin=subprocess.DEVNULL,
             start_new_session=True,
         )
+        if self.nice:
+            os.setpriority(os.PRIO_PROCESS, self.proc.pid, self.nice)
         log.close()
 
     def poll(self) -> int | None:
@@ -121,17 +126,9 @@ class RunStats:
             }
 
 
-def _role_argv(command: str, config_path: Path, run_dir: Path) -> list[str]:
-    return [
-        sys.executable,
-        "-m",
-        "common.cli",
-        command,
-        "--config",
-        str(config_path),
-        "--run-dir",
-        str(run_dir),
-    ]
+def _role_argv(command: str, config_path: Path, run_dir: Path | None = None) -> list[str]:
+    where = ["--run-dir", str(run_dir)] if run_dir is not None else []
+    return [sys.executable, "-m", "common.cli", command, "--config", str(config_path), *where]
 
 
 def _latest_checkpoint(run_dir: Path) -> Path | None:
@@ -161,6 +158,7 @@ def prepare_run(cfg: Config, run_dir: Path, hub_port: int) -> Path:
     data["transport"]["mode"] = "peer"
     data["transport"]["connect"] = [f"tcp/127.0.0.1:{hub_port}"]
     data["transport"]["listen"] = []
+    data["replay"]["storage_dir"] = data["replay"]["storage_dir"] or str(run_dir / "replay")
     path = run_dir / "config.yaml"
     path.write_text(yaml.safe_dump(json.loads(json.dumps(data)), sort_keys=False))
     (run_dir / "zenoh_endpoint").write_text(f"tcp/127.0.0.1:{hub_port}\n")
@@ -227,13 +225,14 @@ class Supervisor:
         self.cfg, self.run_dir, self.hub_port = cfg, run_dir, hub_port
         self.budget_episodes, self.budget_s, self.as_json = episodes, minutes * 60.0, as_json
         logs = run_dir / "logs"
-        self.replay = Role("replay", _role_argv("replay", config_path, run_dir), logs / "replay.log")
+        self.replay = Role("replay", _role_argv("replay", config_path), logs / "replay.log")
         self.learner = Role("learner", _role_argv("learner", config_path, run_dir), logs / "learner.log")
         self.actors = [
             Role(
                 f"actor-{i}",
                 _role_argv("actor", config_path, run_dir) + ["--id", str(i)],
                 logs / f"actor-{i}.log",
+                nice=ACTOR_NICE,
             )
             for i in range(cfg.actor.count)
         ]
@@ -357,6 +356,9 @@ class Supervisor:
     def _summarise(self, seconds: float) -> int:
         snap = self.stats.snapshot()
         roles = [self.replay, self.learner, *self.actors]
+        for role in roles:
+            if role.proc is not None and len(role.exit_codes) < role.restarts + 1:
+                role.exit_codes.append(role.proc.returncode)
         summary = {
             "run_dir": str(self.run_dir),
             "stop_reason": self.reason or "stopped",
