@@ -45,6 +45,12 @@ def _ease_out(n: int) -> np.ndarray:
     return 1.0 - (1.0 - t) ** 2
 
 
+def _ease_in(n: int) -> np.ndarray:
+    """Fractions of a path for n steps, accelerating from rest (so a lift leaves its support gently)."""
+    t = np.arange(1, n + 1) / n
+    return t**2
+
+
 class Gripper:
     """The gripper of one world; ``holding`` is the attached object, if any."""
 
@@ -154,9 +160,12 @@ class Gripper:
         skip = exclude | set(bodies)
         return any(pt[2] not in skip for b in bodies for pt in p.getContactPoints(bodyA=b, physicsClientId=c))
 
-    def _move(self, start: np.ndarray, goal: np.ndarray, quat, steps: int, stop_on_contact: bool) -> int:  # noqa: ANN001
-        """Simulated straight move of the tool point; returns the steps taken (early on contact)."""
-        for n, s in enumerate(_ease_out(steps), start=1):
+    def _move(  # noqa: ANN001
+        self, start: np.ndarray, goal: np.ndarray, quat, steps: int, stop_on_contact: bool, lift: bool = False
+    ) -> int:
+        """Simulated straight move of the tool point, decelerating to the goal (accelerating from the
+        start for a ``lift``); returns the steps taken (early on contact)."""
+        for n, s in enumerate(_ease_in(steps) if lift else _ease_out(steps), start=1):
             self._set_target(start + s * (goal - start), quat)
             self.world.step()
             if stop_on_contact and self._contacts(set()):
@@ -214,7 +223,7 @@ class Gripper:
         )  # fmt: skip
         p.changeConstraint(self._grasp, maxForce=cfg.gripper_max_force, physicsClientId=c)
         self.holding = obj
-        steps += self._move(np.asarray(gpos), pre, quat, cfg.lift_steps, stop_on_contact=False)
+        steps += self._move(np.asarray(gpos), pre, quat, cfg.lift_steps, stop_on_contact=False, lift=True)
         self.park()
         return obj, steps
 
