@@ -132,8 +132,9 @@ def _role_argv(command: str, config_path: Path, run_dir: Path | None = None) -> 
 
 
 def _latest_checkpoint(run_dir: Path) -> Path | None:
-    ckpts = sorted((run_dir / "checkpoints").glob("*.ckpt"), key=lambda p: p.stat().st_mtime)
-    return ckpts[-1] if ckpts else None
+    """The learner's checkpoint (``learner.service`` writes ``<run dir>/learner.ckpt`` atomically)."""
+    ckpt = run_dir / "learner.ckpt"
+    return ckpt if ckpt.is_file() else None
 
 
 def _open_hub(cfg: Config, port: int):  # noqa: ANN202 - zenoh.Session

@@ -1,0 +1,106 @@
+"""`asrse3 train` end to end on loopback: real replay, learner and actor processes under the supervisor.
+
+One bounded run checks what a user relies on: episodes arrive and are counted, the learner trains and its
+weight versions reach the actors, an actor killed with SIGKILL comes back with a new incarnation, and the
+budget stops everything cleanly with a summary and a checkpoint in the run folder.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _actor_pids(run_dir: Path, actor_id: int) -> list[int]:
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            cmd = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        args = [c.decode(errors="replace") for c in cmd]
+        if (
+            "actor" in args
+            and str(run_dir) in args
+            and args[args.index("--id") + 1 : args.index("--id") + 2] == [str(actor_id)]
+        ):
+            pids.append(int(proc.name))
+    return pids
+
+
+@pytest.fixture(scope="module")
+def expert_file(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("expert") / "2s.expert"
+    cmd = [
+        sys.executable,
+        "-m",
+        "common.cli",
+        "expert",
+        "--task",
+        "2s",
+        "--transitions",
+        "64",
+        "--workers",
+        "1",
+    ]
+    subprocess.run(
+        [*cmd, "--seed", "0", "--out", str(out)], check=True, cwd=ROOT, capture_output=True, timeout=300
+    )
+    return out
+
+
+def test_train_runs_restarts_an_actor_and_stops_on_budget(tmp_path, expert_file):
+    run_dir = tmp_path / "run"
+    cmd = [
+        sys.executable, "-m", "common.cli", "train", "--config", str(ROOT / "deploy/configs/default.yaml"),
+        "--expert", str(expert_file), "--actors", "2", "--minutes", "1.5", "--run-dir", str(run_dir), "--json",
+        "--set", "run.name=ci-train", "--set", "model.width=0.125", "--set", "learner.pretrain_steps=6",
+        "--set", "learner.weights_every=2", "--set", "learner.target_update=4", "--set", "learner.batch_size=8",
+        "--set", "replay.min_size=8",
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        pids = []
+        while time.monotonic() < deadline and not pids:
+            time.sleep(1.0)
+            if (run_dir / "logs" / "actor-1.log").exists() and "episode" in (
+                run_dir / "logs" / "actor-1.log"
+            ).read_text(errors="replace"):
+                pids = _actor_pids(run_dir, 1)
+        assert pids, "actor 1 never started an episode"
+        status = subprocess.run(
+            [sys.executable, "-m", "common.cli", "status", "--run-dir", str(run_dir), "--seconds", "4", "--json"],
+            cwd=ROOT, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert status.returncode == 0, status.stderr
+        picture = json.loads(status.stdout)
+        assert {"replay/0", "learner/0", "actor/0", "actor/1"} <= set(picture["alive"]), picture["alive"]
+        assert "learner/0" in picture["latest"] and "replay/0" in picture["latest"]
+        for pid in pids:
+            os.kill(pid, signal.SIGKILL)
+        out, err = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err[-3000:]
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["stop_reason"].startswith("time budget")
+    assert summary["episodes"] > 0
+    assert summary["restarts"]["actor-1"] >= 1 and summary["restarts"]["learner"] == 0
+    full = json.loads((run_dir / "summary.json").read_text())
+    assert full["learner"].get("step", 0) > 0, "the learner never reported a training step"
+    versions = [c["policy_version"] for c in full["curve"]]
+    assert max(versions) > min(versions), "actors never acted with newer weights"
+    assert "incarnation 1" in (run_dir / "logs" / "actor-1.log").read_text()
+    assert (run_dir / "learner.ckpt").is_file(), "no checkpoint in the run folder"
+    assert not _actor_pids(run_dir, 0) and not _actor_pids(run_dir, 1), "actors left running"
