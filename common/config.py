@@ -82,6 +82,10 @@ class ModelConfig:
     architecture: str = "asrse3"  # "asrse3" or "fcn"
     size: str = "compact"  # "paper" or "compact"
     width: float = 1.0  # channel multiplier (tests and CPU runs use < 1)
+    # Scale of the x-y-θ q2 input (f2 crop and in-hand image, metres → pixel units). METHOD.md scales only
+    # the 6-DOF crops (×300, to match the voxel counts); unscaled x-y-θ crops (0–0.03) left θ at chance in
+    # our 2s pretraining, ×300 learns it. 1.0 gives the paper text's unscaled input.
+    xyt_crop_scale: float = 300.0
 
 
 @dataclass
@@ -153,6 +157,7 @@ class ExpertConfig:
     above_xy: float = 0.02  # m, an object is "above" another within this |dx| and |dy|
     move_tolerance: float = 0.005  # m, a step may move only the handled object further than this
     place_drop: float = 0.002  # m, 6-DOF places release the object this far above its support
+    action_tries: int = 6  # candidate actions tried per expert step (a failed try is taken back)
 
 
 @dataclass

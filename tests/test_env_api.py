@@ -195,3 +195,28 @@ def test_render_writes_scene_and_heightmap_png(tmp_path):
     assert main(["--task", "h2", "--seed", "0", "--out", str(out), "--goal"]) == 0
     with Image.open(out) as img:
         assert img.width > 2 * img.height > 600  # two panels side by side
+
+
+def test_snapshot_restore_takes_an_action_back(env):
+    """A tried pick or place is undone: poses, the grasp, the step count and the observation come back,
+    and the restored episode goes on (the held cube is placed and released)."""
+    obs = env.reset()
+    snap = env.snapshot()
+    poses = env.object_poses()
+    env.step(_pick_action(env, 1))
+    assert env.holding is env.objects[1]
+    env.restore(snap)
+    assert env.holding is None and env.steps == 0
+    for (pos, quat), (pos0, quat0) in zip(env.object_poses(), poses, strict=True):
+        np.testing.assert_allclose(pos, pos0, atol=1e-9)
+        np.testing.assert_allclose(quat, quat0, atol=1e-9)
+    obs2, _, _, info = env.step(_pick_action(env, 1))
+    assert info["grasped"] and env.steps == 1
+    held = env.snapshot()
+    env.step(_place_on_action(env, 0))
+    assert env.holding is None
+    env.restore(held)
+    assert env.holding is env.objects[1] and env.steps == 1
+    _, _, _, info = env.step(_place_on_action(env, 0))
+    assert not info["grasped"] and env.holding is None
+    assert env.objects[1].body != env.objects[0].body and obs.heightmap.shape == obs2.heightmap.shape

@@ -331,3 +331,20 @@ def test_low_roof_fails_only_on_height(world, task):
     roof, a, b = objs[-1], objs[0], objs[1]
     assert sc.on_top(roof, a) and sc.on_top(roof, b) and sc.upright(roof)
     assert not success(world, task, objs)
+
+
+@pytest.mark.parametrize("task", ["imran", "imdis"])
+def test_goal_bases_stand_without_the_roof(world, task):
+    """Stacked random-shape bases are built so that they stand alone: lifting the roof off leaves them."""
+    spec = tasks.TASKS[task]
+    for seed in range(3):
+        objs = tasks.build_goal(world, spec, np.random.default_rng(seed), CFG)
+        if not tasks.is_success(world, spec, objs):
+            continue  # reset_goal would draw again
+        bases = [o for o in objs if o.kind == "random"]
+        before = _xy(world, bases)
+        reset_centre_pose(
+            world.client, objs[0].body, np.array([2.0, 2.0, 1.0]), np.array([0.0, 0.0, 0.0, 1.0])
+        )
+        world.settle(240, bodies=[o.body for o in bases])
+        assert np.abs(_xy(world, bases) - before).max() < 0.005, f"{task} seed {seed}"

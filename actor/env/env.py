@@ -12,6 +12,7 @@ import dataclasses
 import time
 
 import numpy as np
+import pybullet as p
 
 from actor.env import tasks
 from actor.env.gripper import Gripper
@@ -93,6 +94,29 @@ class BlockEnv:
             if tasks.is_success(self.world, self.spec, self.objects):
                 return self._observe(self._empty_hand())
         raise RuntimeError(f"task {self.spec.name}: no stable goal structure in {max_tries} tries")
+
+    # -- trying actions -----------------------------------------------------------------------------
+    def snapshot(self) -> tuple:
+        """The state between two steps (object poses and velocities, the grasp, step count, observation),
+        for ``restore``: lets a caller (the expert) try an action and take it back."""
+        c = self.world.client
+        bodies = tuple(
+            (
+                p.getBasePositionAndOrientation(o.body, physicsClientId=c),
+                p.getBaseVelocity(o.body, physicsClientId=c),
+            )
+            for o in self.objects
+        )
+        return bodies, self.gripper.grasp_state(), self.steps, self._obs
+
+    def restore(self, snap: tuple) -> None:
+        """Return to a ``snapshot`` of this episode (kinematic resets; the simulation continues from there)."""
+        bodies, grasp, self.steps, self._obs = snap
+        c = self.world.client
+        for o, ((pos, quat), (lin, ang)) in zip(self.objects, bodies, strict=True):
+            p.resetBasePositionAndOrientation(o.body, pos, quat, physicsClientId=c)
+            p.resetBaseVelocity(o.body, lin, ang, physicsClientId=c)
+        self.gripper.restore_grasp(grasp)
 
     # -- stepping -----------------------------------------------------------------------------------
     def step(self, action, primitive: str | None = None) -> tuple[Observation, float, bool, dict]:  # noqa: ANN001

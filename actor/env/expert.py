@@ -60,6 +60,9 @@ def _pairwise_xy(pos: np.ndarray) -> np.ndarray:
 
 
 SEPARATION_MARGIN = 0.002  # m, the tightest placement clearance exceeds the done separation by this
+PICK_SHIFT = 2  # px, how far x-y-θ pick candidates move from the object's centre
+PICK_TIP_CLEARANCE = 0.003  # m, finger tips above the bottom of an object that rests on another
+PICK_MIN_DEPTH = 0.008  # m, finger tips below the top of the object
 
 
 def separated(pos: np.ndarray, distance: float) -> bool:
@@ -110,6 +113,50 @@ def pick_action(env: Any, target: int) -> np.ndarray:
     tool = pos + (obj.half_extents[2] - env.cfg.pick_z_offset) * up
     phi, psi = tilt_for_normal(up, theta)
     return env.grid.from_pose(Pose(float(tool[0]), float(tool[1]), float(tool[2]), theta, phi, psi))
+
+
+def _pick_depth_penalty(env: Any, target: int, z: np.ndarray) -> np.ndarray:
+    """How far heuristic grasp heights ``z`` (x-y-θ) lie outside the band that grips ``target`` alone:
+    the finger tips at least ``PICK_TIP_CLEARANCE`` above its bottom (clear of what it rests on) and at
+    least ``PICK_MIN_DEPTH`` below its top (enough pad contact)."""
+    lo, hi = p.getAABB(env.objects[target].body, physicsClientId=env.world.client)
+    floor = lo[2] < PICK_TIP_CLEARANCE  # on the floor nothing lies under the tips
+    low = 0.0 if floor else lo[2] + PICK_TIP_CLEARANCE
+    high = hi[2] - PICK_MIN_DEPTH
+    return np.maximum(low - z, 0.0) + np.maximum(z - high, 0.0)
+
+
+def pick_candidates(env: Any, target: int, count: int, heightmap: np.ndarray) -> list[np.ndarray]:
+    """Up to ``count`` grid actions to grasp ``target``: ``pick_action`` first, then its grid neighbours
+    (``heightmap``: the current observation's, which decides the x-y-θ heights).
+
+    x-y-θ: pixels within ``PICK_SHIFT`` px and θ ± one bin, ranked by how well the heuristic height grips
+    the target alone (``_pick_depth_penalty``), then by their distance from the first. 6-DOF: neighbouring
+    z bins first (the 6.7 mm grid often puts the tips on a support or too high), then θ, φ, ψ.
+    """
+    first = pick_action(env, target)
+    sizes = np.asarray(env.grid.sizes)
+    if env.grid.action_space == "xyt":
+        r = np.arange(-PICK_SHIFT, PICK_SHIFT + 1)
+        d = np.array(np.meshgrid(r, r, [0, 1, -1], indexing="ij")).reshape(3, -1).T
+        cand = first[None] + d
+        cand[:, 2] %= sizes[2]
+        cand = cand[np.all((cand[:, :2] >= 0) & (cand[:, :2] < sizes[:2]), axis=1)]
+        z = np.array([env.heuristic_z(heightmap, int(a[0]), int(a[1]), "pick") for a in cand])
+        dist = np.abs(cand[:, :2] - first[:2]).sum(axis=1) + 2 * (cand[:, 2] != first[2])
+        order = np.lexsort((dist, np.round(_pick_depth_penalty(env, target, z), 3)))
+        ranked = [first] + [cand[k] for k in order if not np.array_equal(cand[k], first)]
+        return ranked[:count]
+    steps = [(3, 1), (3, -1), (2, 1), (2, -1), (4, 1), (4, -1), (5, 1), (5, -1), (3, 2), (3, -2)]
+    out = [first]
+    for f, delta in steps:
+        a = first.copy()
+        a[f] += delta
+        if f == 2:
+            a[2] %= sizes[2]
+        if 0 <= a[f] < sizes[f]:
+            out.append(a)
+    return out[:count]
 
 
 def _packable(near: np.ndarray, alive: np.ndarray, limit: int) -> int:
@@ -186,8 +233,40 @@ def place_action(env: Any, cfg: ExpertConfig, held: int, hang: float) -> np.ndar
     return env.grid.from_pose(Pose(x, y, z, theta, phi, psi))
 
 
+def _verdict(
+    env: Any, cfg: ExpertConfig, primitive: str, target: int, before: np.ndarray, info: dict
+) -> str | None:
+    """Why a step invalidates the episode (§6.3), or None: the env reports an invalid state, an object other
+    than the handled one moved more than ``cfg.move_tolerance``, or g did not toggle (a pick that does not
+    hold the target, a place that does not release it)."""
+    moved = np.linalg.norm(_positions(env) - before, axis=1) > cfg.move_tolerance
+    if info.get("invalid_reason"):
+        return f"env: {info['invalid_reason']}"
+    if moved.sum() > 1 or (moved.any() and not moved[target]):
+        return f"{primitive} moved {int(moved.sum())} objects"
+    if primitive == "pick" and (env.holding is None or env.holding.body != env.objects[target].body):
+        return "pick did not grasp the target"
+    if primitive == "place" and env.holding is not None:
+        return "place did not release the object"
+    return None
+
+
+def _touches_others(env: Any, target: int) -> bool:
+    """Whether the object just placed touches another object (it should stand alone on free floor)."""
+    client, body = env.world.client, env.objects[target].body
+    others = {o.body for k, o in enumerate(env.objects) if k != target}
+    return any(pt[2] in others for pt in p.getContactPoints(bodyA=body, physicsClientId=client))
+
+
 def deconstruct(env: Any, cfg: ExpertConfig) -> Deconstruction:
-    """Run one deconstruction episode from ``env.reset_goal()`` and check it against §6.3–6.4."""
+    """Run one deconstruction episode from ``env.reset_goal()`` and check it against §6.3–6.4.
+
+    Each step tries up to ``cfg.action_tries`` candidate actions (``env.snapshot`` / ``env.restore`` take a
+    failed try back): pick candidates are grid neighbours of the centre grasp (``pick_candidates``), place
+    candidates fresh free-floor spots, where a place whose object ends up touching another also counts as
+    failed. Only the step that is kept is recorded; the last try is kept whatever happens, so the episode
+    rules still decide validity.
+    """
     obs = env.reset_goal()
     n = len(env.objects)
     episode = Deconstruction()
@@ -196,37 +275,47 @@ def deconstruct(env: Any, cfg: ExpertConfig) -> Deconstruction:
     while True:
         before = _positions(env)
         if env.holding is None:
+            primitive = "pick"
             target = pick_target(env, cfg)
-            action, primitive = pick_action(env, target), "pick"
+            candidates = iter(pick_candidates(env, target, cfg.action_tries, obs.heightmap))
             bottom = p.getAABB(env.objects[target].body, physicsClientId=env.world.client)[0][2]
         else:
-            action, primitive = place_action(env, cfg, target, hang), "place"
-            if action is None:
-                episode.invalid = "no free floor to place on"
-                return episode
-        next_obs, _, done, info = env.step(action)
+            primitive = "place"
+            candidates = (place_action(env, cfg, target, hang) for _ in range(cfg.action_tries))
+        action = next(candidates)
+        if action is None:
+            episode.invalid = "no free floor to place on"
+            return episode
+        for tries_left in range(cfg.action_tries - 1, -1, -1):
+            snap = env.snapshot()
+            next_obs, _, done, info = env.step(action)
+            verdict = _verdict(env, cfg, primitive, target, before, info)
+            if verdict is None and primitive == "place" and _touches_others(env, target):
+                verdict = "placed object touches another"
+            if verdict is None or tries_left == 0:
+                break
+            retry = next(candidates, None)
+            if retry is None:
+                break
+            env.restore(snap)
+            action = retry
+        if verdict == "placed object touches another":
+            verdict = None  # the last try: allowed by the episode rules
         if primitive == "pick" and env.grid.action_space == "6dof":
             hang = float(env.grid.zs[action[3]]) - bottom
         recorded = env.in_hand_image(next_obs.heightmap, action) if primitive == "place" else zeros
         episode.steps.append(DeconstructionStep(obs, action, primitive, next_obs, recorded, info))
         obs = next_obs
-        moved = np.linalg.norm(_positions(env) - before, axis=1) > cfg.move_tolerance
-        if info.get("invalid_reason"):
-            episode.invalid = f"env: {info['invalid_reason']}"
-        elif moved.sum() > 1 or (moved.any() and not moved[target]):
-            episode.invalid = f"{primitive} moved {int(moved.sum())} objects"
-        elif primitive == "pick" and (env.holding is None or env.holding.body != env.objects[target].body):
-            episode.invalid = "pick did not grasp the target"
-        elif primitive == "place" and env.holding is not None:
-            episode.invalid = "place did not release the object"
-        elif (
-            env.holding is None
-            and len(episode.steps) >= 2 * (n - 1)
-            and separated(_positions(env), cfg.separation)
-        ):
-            break
-        elif done:
-            episode.invalid = "step cap before the scene was scattered"
+        episode.invalid = verdict
+        if episode.invalid is None:
+            if (
+                env.holding is None
+                and len(episode.steps) >= 2 * (n - 1)
+                and separated(_positions(env), cfg.separation)
+            ):
+                break
+            if done:
+                episode.invalid = "step cap before the scene was scattered"
         if episode.invalid:
             return episode
     t = len(episode.steps)

@@ -250,6 +250,30 @@ class Gripper:
         self.park()
         return steps
 
+    def grasp_state(self) -> tuple:
+        """What is held, its pose relative to the gripper and the finger joint states (``restore_grasp``)."""
+        joints = p.getJointStates(self.body, [0, 1], physicsClientId=self.client)
+        return self.holding, self._held_rel, tuple((s[0], s[1]) for s in joints)
+
+    def restore_grasp(self, state: tuple) -> None:
+        """Return to a ``grasp_state``, parked: the same fingers, and nothing held or the same object at
+        the same relative pose, attached again by a new fixed constraint. Undoes a tried action."""
+        self.drop()
+        obj, rel, joints = state
+        c = self.client
+        for j, (q, qdot) in enumerate(joints):
+            p.resetJointState(self.body, j, q, qdot, physicsClientId=c)
+        if obj is None:
+            return
+        self._grasp = p.createConstraint(
+            self.body, -1, obj.body, -1, p.JOINT_FIXED, [0, 0, 0], rel[0], [0, 0, 0], rel[1],
+            physicsClientId=c,
+        )  # fmt: skip
+        p.changeConstraint(self._grasp, maxForce=self.cfg.gripper_max_force, physicsClientId=c)
+        self.holding, self._held_rel = obj, rel
+        self._set_fingers(-self.cfg.finger_speed)  # as after a pick: the jaws keep squeezing
+        self.teleport(PARK, (0.0, 0.0, 0.0, 1.0))
+
     def drop(self) -> None:
         """Forget a held object without simulating (episode reset); the caller removes the bodies."""
         if self._grasp is not None:

@@ -22,7 +22,7 @@ from itertools import combinations
 import numpy as np
 
 from actor.env.objects import MESH_IDS, RANDOM_BRICK_HIGH, RANDOM_BRICK_LOW, SimObject, spawn_object
-from actor.env.predicates import UPRIGHT_MAX_TILT, Scene, reset_centre_pose
+from actor.env.predicates import UPRIGHT_MAX_TILT, Scene, centre_pose, reset_centre_pose
 from actor.env.ramp import STRIP, Ramp, add_ramp, ramp_of, sample_ramp
 from actor.env.world import World
 from common.config import EnvConfig
@@ -43,6 +43,9 @@ IMRAN_ROOF_MAX_TILT = np.deg2rad(9.0)
 # Vertical clearance between the levels of a spawned goal structure, so nothing starts interpenetrating.
 LEVEL_GAP = 0.001
 PLACEMENT_CANDIDATES = 256
+# Goal columns of stacked random shapes: tries, and how far (x-y) a shape may slide while they settle.
+STABLE_STACK_TRIES = 6
+STABLE_STACK_SLIDE = 0.002
 PLACEMENT_TRIES = 50
 PARK = np.array([10.0, 0.0, 1.0])  # where objects wait between spawning and placement
 
@@ -298,11 +301,19 @@ def _base_frame(
     return centre[np.argmax(ok)], ramp.yaw
 
 
-def _build(world: World, layers: Sequence[_Pair | _Span], centre: np.ndarray, yaw: float, gap: float) -> None:
-    """Spawn the layers bottom-up: pair columns at centre ± gap/2 along the yaw direction."""
+def _build(
+    world: World,
+    layers: Sequence[_Pair | _Span],
+    centre: np.ndarray,
+    yaw: float,
+    gap: float,
+    tops: Sequence[float] = (0.0, 0.0),
+) -> list[float]:
+    """Spawn the layers bottom-up: pair columns at centre ± gap/2 along the yaw direction, from the column
+    heights ``tops``. Returns the column tops."""
     u = np.array([np.cos(yaw), np.sin(yaw)])
     feet = (centre - 0.5 * gap * u, centre + 0.5 * gap * u)
-    tops = [0.0, 0.0]
+    tops = list(tops)
     for layer in layers:
         if isinstance(layer, _Pair):
             for k, column in enumerate((layer.left, layer.right)):
@@ -311,6 +322,48 @@ def _build(world: World, layers: Sequence[_Pair | _Span], centre: np.ndarray, ya
         else:
             top = _put(world, layer.obj, centre, max(tops), _object_yaw(layer.obj, yaw))
             tops = [top, top]
+    return tops
+
+
+def _stable_columns(
+    world: World,
+    pair: _Pair,
+    centre: np.ndarray,
+    yaw: float,
+    gap: float,
+    rng: np.random.Generator,
+    cfg: EnvConfig,
+) -> list[float]:
+    """Put a pair layer whose columns stack random shapes and settle it alone, so that it stands without
+    what goes on top: a construction has to build it that way, and a deconstruction that lifts the roof
+    off must leave it standing. A column whose upper shape slides off is put again, upside order first,
+    then with its upper shapes turned to random yaws. Returns the column tops."""
+    u = np.array([np.cos(yaw), np.sin(yaw)])
+    feet = (centre - 0.5 * gap * u, centre + 0.5 * gap * u)
+    columns = [list(pair.left), list(pair.right)]
+    tops = [0.0, 0.0]
+    pending = [0, 1]
+    for attempt in range(STABLE_STACK_TRIES):
+        for k in pending:
+            if attempt % 2 == 1:
+                columns[k].reverse()
+            turn = 0.0 if attempt < 2 else float(rng.uniform(0.0, 2 * np.pi))
+            tops[k] = 0.0
+            for j, obj in enumerate(columns[k]):
+                tops[k] = _put(world, obj, feet[k], tops[k], _object_yaw(obj, yaw) + (turn if j else 0.0))
+        moving = [o for k in pending for o in columns[k]]
+        put = np.array([centre_pose(world.client, o.body)[0] for o in moving])
+        steps = world.settle(cfg.reset_settle_steps, bodies=[o.body for o in moving])
+        slide = np.abs(np.array([centre_pose(world.client, o.body)[0] for o in moving]) - put)[:, :2].max(
+            axis=1
+        )
+        slid = {o.body for o, s in zip(moving, slide, strict=True) if s >= STABLE_STACK_SLIDE}
+        pending = [
+            k for k in pending if steps >= cfg.reset_settle_steps or slid & {o.body for o in columns[k]}
+        ]
+        if not pending:
+            break
+    return tops
 
 
 def _object_yaw(obj: SimObject, yaw: float) -> float:
@@ -383,7 +436,13 @@ def build_goal(world: World, spec: TaskSpec, rng: np.random.Generator, cfg: EnvC
     gap_range = cfg.goal_base_gap_im if spec.structure.startswith("im") else cfg.goal_base_gap
     gap = 0.0 if single else float(rng.uniform(*gap_range))
     centre, yaw = _base_frame(rng, cfg, ramp, _half_span(layers, gap))
-    _build(world, layers, centre, yaw, gap)
+    if isinstance(layers[0], _Pair) and any(
+        len(col) > 1 and col[1].kind == "random" for col in (layers[0].left, layers[0].right)
+    ):
+        tops = _stable_columns(world, layers[0], centre, yaw, gap, rng, cfg)
+        _build(world, layers[1:], centre, yaw, gap, tops)
+    else:
+        _build(world, layers, centre, yaw, gap)
     if rest:
         taken = [(centre + s * 0.5 * gap * np.array([np.cos(yaw), np.sin(yaw)]), False) for s in (-1, 1)]
         taken.append((centre, True))
