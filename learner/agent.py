@@ -56,7 +56,7 @@ def _level_image(
     encoder: LevelEncoder, level: int, hm: torch.Tensor, in_hand: torch.Tensor, action: torch.Tensor
 ) -> torch.Tensor:
     """f_level(s, a_1..a_{level−1}) with H appended as extra channels: (B, C + C_h, 24, 24)."""
-    return torch.cat([encoder(level, hm, action), in_hand], dim=1)
+    return torch.cat([encoder(level, hm, action), in_hand * encoder.in_hand_scale], dim=1)
 
 
 def evaluate_chain(
@@ -153,7 +153,7 @@ class Policy:
         self.nets = build_networks(cfg).to(self.device)
         if self.device.type == "cpu":
             self.nets.use_channels_last()  # faster on CPU in fp32 and bf16 alike (measured 1.3-1.7× on q1)
-        self.encoder = LevelEncoder(self.grid).to(self.device)
+        self.encoder = LevelEncoder(self.grid, cfg.model.xyt_crop_scale).to(self.device)
         self.in_hand_channels = in_hand_channels(cfg.env.action_space)
 
     def _tensor(self, array: np.ndarray) -> torch.Tensor:

@@ -118,13 +118,16 @@ class LevelEncoder(torch.nn.Module):
     """f2..f_n from grid indices: ``forward(level, hm, action)`` gives the (C, 24, 24) image of level ``level``
     (2..n) for the partial action ``action`` (B, ≥ level − 1) = (px, py, θ, z, φ) indices on ``grid``.
 
-    In 6-DOF the f2/f3 crops are scaled by 1/res (×300: metres → voxel units) to match the projections."""
+    In 6-DOF the f2/f3 crops are scaled by 1/res (×300: metres → voxel units) to match the projections; in
+    x-y-θ by ``xyt_crop_scale`` (``model.xyt_crop_scale``), and so is the in-hand image given to q2
+    (``in_hand_scale``)."""
 
-    def __init__(self, grid: ActionGrid) -> None:
+    def __init__(self, grid: ActionGrid, xyt_crop_scale: float = 1.0) -> None:
         super().__init__()
         self.action_space = grid.action_space
         self.res = grid.resolution
-        self.crop_scale = 1.0 if grid.action_space == "xyt" else 1.0 / grid.resolution
+        self.crop_scale = xyt_crop_scale if grid.action_space == "xyt" else 1.0 / grid.resolution
+        self.in_hand_scale = xyt_crop_scale if grid.action_space == "xyt" else 1.0
         for name in ("thetas", "zs", "phis"):
             self.register_buffer(
                 name, torch.as_tensor(getattr(grid, name), dtype=torch.float64), persistent=False

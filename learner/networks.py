@@ -36,6 +36,7 @@ class NetSpec:
     in_hand_channels: int
     heightmap_size: int
     levels: tuple[int, ...]  # partial-action sizes a1..a_n (FCN: one level of 8·H·W)
+    xyt_crop_scale: float  # input scaling of the x-y-θ q2 image; weights trained with another are wrong
     version: int = ARCH_VERSION
 
     @property
@@ -61,6 +62,7 @@ def net_spec(cfg) -> NetSpec:  # noqa: ANN001 - common.config.Config
         size=cfg.model.size,
         width=float(cfg.model.width),
         in_hand_channels=in_hand_channels(cfg.env.action_space),
+        xyt_crop_scale=float(cfg.model.xyt_crop_scale) if cfg.env.action_space == "xyt" else 1.0,
         heightmap_size=cfg.env.heightmap_size,
         levels=tuple(int(n) for n in levels),
     )

@@ -68,7 +68,8 @@ def test_greedy_chain_is_argmax_at_every_level_vs_numpy_brute_force(space):
             pixel_q = q1[i, int(batch.holding[i])]
             assert a[i, 0] * 90 + a[i, 1] == pixel_q.argmax()
             np.testing.assert_allclose(res.q_values[0][i].ravel(), pixel_q, atol=1e-6)
-        scale = 1.0 if space == "xyt" else 300.0
+        scale = cfg.model.xyt_crop_scale if space == "xyt" else 300.0
+        ih_scale = cfg.model.xyt_crop_scale if space == "xyt" else 1.0
         zero = np.zeros(4)
         th = grid.thetas[a[:, 2]]
         images = {2: G.crop(batch.heightmap, a[:, 0], a[:, 1])[:, None] * scale}
@@ -78,7 +79,7 @@ def test_greedy_chain_is_argmax_at_every_level_vs_numpy_brute_force(space):
             images[4] = G.projection(batch.heightmap, a[:, 0], a[:, 1], z, th, zero, zero, grid.resolution)
             images[5] = G.projection(batch.heightmap, a[:, 0], a[:, 1], z, th, ph, zero, grid.resolution)
         for level, img in images.items():
-            x = torch.cat([torch.from_numpy(img.astype(np.float32)), ih], dim=1)
+            x = torch.cat([torch.from_numpy(img.astype(np.float32)), ih * ih_scale], dim=1)
             q = nets.head(level, x, e).numpy()
             for i in range(4):
                 values = q[i, int(batch.holding[i])]

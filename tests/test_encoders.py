@@ -82,6 +82,11 @@ def test_level_encoder_matches_numpy_with_6dof_scaling():
     )
     with pytest.raises(ValueError, match="level 3"):
         xyt(3, T(hm), T(a[:, :3]))
+    scaled = E.LevelEncoder(ActionGrid("xyt"), xyt_crop_scale=300.0)
+    np.testing.assert_allclose(
+        scaled(2, T(hm), T(a[:, :3])).numpy(), G.crop(hm, a[:, 0], a[:, 1])[:, None] * 300.0, atol=3e-3
+    )
+    assert scaled.in_hand_scale == 300.0 and enc.in_hand_scale == 1.0
 
 
 def test_in_hand_images_match_numpy():
