@@ -35,7 +35,7 @@ def _valid_episode(task: str, action_space: str = "xyt", seed: int = 0, tries: i
     raise AssertionError(f"no valid {task} deconstruction in {tries} seeds (last: {decon.invalid})")
 
 
-@pytest.mark.parametrize("task", ["2s", "4h1"])
+@pytest.mark.parametrize("task", ["2s", "4h1", "imh3"])
 def test_reversed_episode_rebuilds_the_goal(task: str) -> None:
     env, batch, decon = _valid_episode(task)
     n, t = len(env.objects), len(batch)
@@ -158,3 +158,20 @@ def test_ctrl_c_keeps_finished_episodes(tmp_path: Path) -> None:
     header, batch = read_dataset(out)
     assert summary["interrupted"] and summary["transitions"] == len(batch) >= 4
     assert batch.done[-1]  # whole episodes only
+
+
+def test_a_failed_try_is_taken_back_and_not_recorded() -> None:
+    """imran seed 2: one expert step needs a second candidate. Only the kept try is recorded: the episode
+    is valid, each recorded state is the one the previous kept step led to, and g alternates."""
+    env = make("imran", seed=2)
+    tries = []
+    step = env.step
+    env.step = lambda action, primitive=None: tries.append(np.array(action)) or step(action, primitive)
+    batch, decon = expert_episode(env, ExpertConfig())
+    assert decon.invalid is None and len(tries) > len(decon.steps)
+    assert all(any(np.array_equal(s.action, t) for t in tries) for s in decon.steps)
+    for prev, nxt in zip(decon.steps, decon.steps[1:], strict=False):
+        assert nxt.obs is prev.next_obs
+    assert [s.info["grasped"] for s in decon.steps] == [k % 2 == 0 for k in range(len(decon.steps))]
+    np.testing.assert_array_equal(batch.next_heightmap[:-1], batch.heightmap[1:])
+    env.close()

@@ -23,7 +23,9 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
+from actor.env.gripper import TOP_DOWN
 from actor.env.objects import grasp_yaw
+from actor.env.ramp import STRIP
 from common.actions import Pose
 from common.config import ExpertConfig
 from common.transition import Observation, Transition, TransitionBatch
@@ -60,6 +62,8 @@ def _pairwise_xy(pos: np.ndarray) -> np.ndarray:
 
 
 SEPARATION_MARGIN = 0.002  # m, the tightest placement clearance exceeds the done separation by this
+RAMP_FIT_MARGIN = 0.003  # m, a placed footprint's margin to the strip's and boards' edges
+TOUCHING = "placed object touches another"  # fails a try, not the episode
 PICK_SHIFT = 2  # px, how far x-y-θ pick candidates move from the object's centre
 PICK_TIP_CLEARANCE = 0.003  # m, finger tips above the bottom of an object that rests on another
 PICK_MIN_DEPTH = 0.008  # m, finger tips below the top of the object
@@ -183,30 +187,61 @@ def _roomy_spot(near: np.ndarray, need: int, tries: int) -> int:
     return int(np.argmax((~near).sum(axis=1)))
 
 
+def _held_corners(env: Any) -> np.ndarray:
+    """(8, 2) x-y offsets from the tool point of the held object's box corners, gripper at θ = φ = ψ = 0
+    (at yaw θ they turn by θ about the tool point)."""
+    obj, rel, _ = env.gripper.grasp_state()
+    r_rel = np.asarray(p.getMatrixFromQuaternion(rel[1])).reshape(3, 3)
+    signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, -1).T
+    corners = TOP_DOWN @ (np.asarray(rel[0])[:, None] + r_rel @ (signs * obj.half_extents).T)
+    return corners[:2].T
+
+
+def _ramp_spots(env: Any, cfg: ExpertConfig, lo: np.ndarray, hi: np.ndarray) -> tuple:
+    """Candidate tool points and grid yaws for a ramp task, with whether the held object's footprint at that
+    yaw (``RAMP_FIT_MARGIN`` wider) lies wholly on the strip or on one board, and inside the workspace
+    (``cfg.place_border_min``). Oriented footprints let a long object lie along a narrow strip or board."""
+    ramp = env.ramp
+    n = cfg.place_tries
+    xy = env.rng.uniform(lo + cfg.place_border_min, hi - cfg.place_border_min, size=(n, 2))
+    theta = env.grid.thetas[env.rng.integers(0, len(env.grid.thetas), size=n)]
+    corners = _held_corners(env)
+    grow = RAMP_FIT_MARGIN * np.sign(corners - corners.mean(axis=0))
+    c, s = np.cos(theta), np.sin(theta)
+    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (n, 2, 2)
+    pts = xy[:, None, :] + np.einsum("nij,kj->nki", rot, corners + grow)  # (n, 8, 2)
+    region = ramp.region(pts.reshape(-1, 2)).reshape(n, -1)
+    fits = np.all(region == region[:, :1], axis=1) & np.isin(region[:, 0], (STRIP, 0, 1))
+    inside = np.all((pts >= lo + cfg.place_border_min) & (pts <= hi - cfg.place_border_min), axis=(1, 2))
+    return xy, theta, fits & inside
+
+
 def place_action(env: Any, cfg: ExpertConfig, held: int, hang: float) -> np.ndarray | None:
     """Grid action that puts the held object on free floor, or None when no free spot was found.
 
     Free floor: ``cfg.place_border`` inside the workspace, ``cfg.place_clearance`` from every other object,
-    wholly on the strip or on one board for a ramp task; on a board the gripper is tilted to the board plane
-    (6-DOF only). A crowded floor (h4, 5h1, the narrow strips and boards of ramp tasks) relaxes first the
-    clearance to ``cfg.place_clearance_min``, then the border to the object's own footprint plus
+    and for a ramp task the footprint at the drawn yaw wholly on the strip or on one board
+    (``_ramp_spots``); on a board the gripper is tilted to the board plane (6-DOF only). A crowded floor
+    (h4, 5h1, the narrow strips and boards of ramp tasks) relaxes first the clearance to
+    ``cfg.place_clearance_min``, then the border to the object's own footprint plus
     ``cfg.place_border_min`` (the whole object stays in view), then the clearance to just over the done
-    separation. ``hang`` = how far below the gripper point
-    the held object's bottom hangs (6-DOF z).
+    separation. ``hang`` = how far below the gripper point the held object's bottom hangs (6-DOF z).
     """
     e = env.cfg
     pos = np.delete(_positions(env), held, axis=0)
     radius = max(env.objects[held].half_extents[:2])
-    tight = min(cfg.place_border, radius + cfg.place_border_min)
     lo = np.array([e.workspace_x[0], e.workspace_y[0]])
     hi = np.array([e.workspace_x[1], e.workspace_y[1]])
-    xy = env.rng.uniform(lo + tight, hi - tight, size=(cfg.place_tries, 2))
+    ramp = env.ramp
+    if ramp is None:
+        tight = min(cfg.place_border, radius + cfg.place_border_min)
+        xy = env.rng.uniform(lo + tight, hi - tight, size=(cfg.place_tries, 2))
+        fits, thetas = np.ones(len(xy), dtype=bool), None
+    else:
+        tight = 0.0  # the footprint test keeps the whole object inside
+        xy, thetas, fits = _ramp_spots(env, cfg, lo, hi)
     border = np.minimum(xy - lo, hi - xy).min(axis=1)
     gap = np.linalg.norm(xy[:, None, :] - pos[None, :, :2], axis=-1).min(axis=1) if len(pos) else np.inf
-    fits = np.ones(len(xy), dtype=bool)
-    ramp = env.ramp
-    if ramp is not None:
-        fits = ramp.fits(xy, radius)
     tiers = (
         (cfg.place_border, cfg.place_clearance),
         (cfg.place_border, cfg.place_clearance_min),
@@ -223,7 +258,8 @@ def place_action(env: Any, cfg: ExpertConfig, held: int, hang: float) -> np.ndar
     near = np.linalg.norm(free[:, None] - free[None], axis=-1) < cfg.place_clearance
     need = max(int((_pairwise_xy(pos).min(axis=1) < cfg.separation).sum()) - 1, 0)  # objects still to move
     k = _roomy_spot(near, need, cfg.place_lookahead)
-    x, y, theta = float(free[k, 0]), float(free[k, 1]), float(env.rng.uniform(0.0, np.pi))
+    x, y = float(free[k, 0]), float(free[k, 1])
+    theta = float(env.rng.uniform(0.0, np.pi)) if thetas is None else float(thetas[ok][k])
     if env.grid.action_space == "xyt":
         return env.grid.from_pose(Pose(x, y, 0.0, theta))
     height, normal = (0.0, np.array([0.0, 0.0, 1.0])) if ramp is None else ramp.surface(free[k])
@@ -258,6 +294,18 @@ def _touches_others(env: Any, target: int) -> bool:
     return any(pt[2] in others for pt in p.getContactPoints(bodyA=body, physicsClientId=client))
 
 
+def _attempt(
+    env: Any, cfg: ExpertConfig, primitive: str, target: int, before: np.ndarray, action: np.ndarray
+) -> tuple[Observation, bool, dict, str | None]:
+    """Execute one expert action; returns the observation, done, info and the verdict of the try (a place
+    whose object ends up touching another fails the try, though the episode rules allow it)."""
+    next_obs, _, done, info = env.step(action)
+    verdict = _verdict(env, cfg, primitive, target, before, info)
+    if verdict is None and primitive == "place" and _touches_others(env, target):
+        verdict = TOUCHING
+    return next_obs, done, info, verdict
+
+
 def deconstruct(env: Any, cfg: ExpertConfig) -> Deconstruction:
     """Run one deconstruction episode from ``env.reset_goal()`` and check it against §6.3–6.4.
 
@@ -288,18 +336,16 @@ def deconstruct(env: Any, cfg: ExpertConfig) -> Deconstruction:
             return episode
         for tries_left in range(cfg.action_tries - 1, -1, -1):
             snap = env.snapshot()
-            next_obs, _, done, info = env.step(action)
-            verdict = _verdict(env, cfg, primitive, target, before, info)
-            if verdict is None and primitive == "place" and _touches_others(env, target):
-                verdict = "placed object touches another"
+            next_obs, done, info, verdict = _attempt(env, cfg, primitive, target, before, action)
             if verdict is None or tries_left == 0:
                 break
-            retry = next(candidates, None)
-            if retry is None:
-                break
             env.restore(snap)
+            retry = next(candidates, None)  # drawn after the restore: a place candidate needs the held object
+            if retry is None:  # nothing else to try: take the last try again
+                next_obs, done, info, verdict = _attempt(env, cfg, primitive, target, before, action)
+                break
             action = retry
-        if verdict == "placed object touches another":
+        if verdict == TOUCHING:
             verdict = None  # the last try: allowed by the episode rules
         if primitive == "pick" and env.grid.action_space == "6dof":
             hang = float(env.grid.zs[action[3]]) - bottom
