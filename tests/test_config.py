@@ -20,7 +20,7 @@ def test_yaml_and_overrides(tmp_path):
     )
     assert cfg.env.task == "4s" and cfg.env.workspace_x == (0.3, 0.6)
     assert cfg.env.action_space == "6dof" and cfg.learner.batch_size == 8 and cfg.learner.lr == 1e-4
-    assert cfg.transport.connect == ["tcp/1.2.3.4:7447"]
+    assert cfg.transport.connect == ["tcp/1.2.3.4:7447"] and cfg.agent.margin == 0.01
     assert config_from_dict(cfg.to_dict()) == cfg
 
 
@@ -30,6 +30,7 @@ def test_yaml_and_overrides(tmp_path):
         (["learner.lrr=1"], "learner.lrr"),
         (["nosuch.key=1"], "nosuch"),
         (["learner.batch_size=abc"], "learner.batch_size"),
+        (["learner.lr=fast"], "learner.lr"),
         (["learner.batch_size=1.5"], "learner.batch_size"),
         (["env.action_space=7dof"], "env.action_space"),
         (["env.workspace_x=[1]"], "env.workspace_x"),
