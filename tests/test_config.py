@@ -16,7 +16,13 @@ def test_yaml_and_overrides(tmp_path):
     path = tmp_path / "run.yaml"
     path.write_text("env:\n  task: 4s\n  workspace_x: [0.3, 0.6]\nlearner:\n  lr: 1.0e-4\n")
     cfg = load_config(
-        path, ["env.action_space=6dof", "learner.batch_size=8", "transport.connect=[tcp/1.2.3.4:7447]"]
+        path,
+        [
+            "env.action_space=6dof",
+            "learner.batch_size=8",
+            "transport.connect=[tcp/1.2.3.4:7447]",
+            "agent.margin=1e-2",
+        ],
     )
     assert cfg.env.task == "4s" and cfg.env.workspace_x == (0.3, 0.6)
     assert cfg.env.action_space == "6dof" and cfg.learner.batch_size == 8 and cfg.learner.lr == 1e-4
