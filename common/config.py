@@ -175,7 +175,7 @@ class VizConfig:
     enabled: bool = False
     connect: str = ""  # gRPC url of a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy
     save: str = ""  # .rrd path; used when connect is empty
-    every: int = 5  # log every N-th actor step
+    every: int = 10  # log every N-th actor step (≈ 6 ms a frame here: every 10th costs ~2 %)
     actors: int = 1  # how many actors (ids 0..n-1) log images
 
 
