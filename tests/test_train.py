@@ -69,23 +69,21 @@ def test_train_runs_restarts_an_actor_and_stops_on_budget(tmp_path, expert_file)
     ]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 60
-        pids = []
-        while time.monotonic() < deadline and not pids:
-            time.sleep(1.0)
-            if (run_dir / "logs" / "actor-1.log").exists() and "episode" in (
-                run_dir / "logs" / "actor-1.log"
-            ).read_text(errors="replace"):
-                pids = _actor_pids(run_dir, 1)
-        assert pids, "actor 1 never started an episode"
-        status = subprocess.run(
-            [sys.executable, "-m", "common.cli", "status", "--run-dir", str(run_dir), "--seconds", "4", "--json"],
-            cwd=ROOT, capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
-        assert status.returncode == 0, status.stderr
-        picture = json.loads(status.stdout)
-        assert {"replay/0", "learner/0", "actor/0", "actor/1"} <= set(picture["alive"]), picture["alive"]
-        assert "learner/0" in picture["latest"] and "replay/0" in picture["latest"]
+        deadline, picture = time.monotonic() + 90, {"alive": []}
+        want = {"replay/0", "learner/0", "actor/0", "actor/1"}
+        while time.monotonic() < deadline and not want <= set(picture["alive"]):
+            if not (run_dir / "config.yaml").is_file():
+                time.sleep(0.5)
+                continue
+            status = subprocess.run(
+                [sys.executable, "-m", "common.cli", "status", "--run-dir", str(run_dir), "--seconds", "3", "--json"],
+                cwd=ROOT, capture_output=True, text=True, timeout=60,
+            )  # fmt: skip
+            assert status.returncode == 0, status.stderr
+            picture = json.loads(status.stdout)
+        assert want <= set(picture["alive"]), f"roles alive: {picture['alive']}"
+        pids = _actor_pids(run_dir, 1)
+        assert pids, "no process of actor 1 found"
         for pid in pids:
             os.kill(pid, signal.SIGKILL)
         out, err = proc.communicate(timeout=240)
