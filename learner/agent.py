@@ -216,7 +216,8 @@ class Policy:
             )
         state = {}
         for k, v in tensors.items():
-            t = torch.as_tensor(v)
+            # decoded wire arrays are read-only views of the message; torch wants writable memory
+            t = torch.as_tensor(v if isinstance(v, torch.Tensor) or v.flags.writeable else np.array(v))
             if tuple(t.shape) != tuple(own[k].shape):
                 raise ValueError(
                     f"weights tensor '{k}' has shape {tuple(t.shape)}, expected {tuple(own[k].shape)}"
