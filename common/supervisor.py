@@ -11,6 +11,8 @@ with the success curve next to the logs and checkpoints.
 from __future__ import annotations
 
 import argparse
+import ctypes
+import ctypes.util
 import json
 import math
 import os
@@ -36,6 +38,15 @@ MAX_RESTARTS = 5
 # On one host the actors yield the CPU to the learner: with few cores, full-speed actors would starve it.
 ACTOR_NICE = 10
 VIEWER_GRPC = "rerun+http://127.0.0.1:9876/proxy"
+
+
+_LIBC = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_supervisor() -> None:
+    """In the child before exec: SIGTERM when the supervisor dies, even by SIGKILL (Linux prctl)."""
+    _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
 
 
 def free_port() -> int:
@@ -68,6 +79,7 @@ class Role:
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             start_new_session=True,
+            preexec_fn=_die_with_supervisor if sys.platform == "linux" else None,
         )
         if self.nice:
             os.setpriority(os.PRIO_PROCESS, self.proc.pid, self.nice)

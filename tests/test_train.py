@@ -88,8 +88,12 @@ def test_train_runs_restarts_an_actor_and_stops_on_budget(tmp_path, expert_file)
             os.kill(pid, signal.SIGKILL)
         out, err = proc.communicate(timeout=240)
     finally:
-        if proc.poll() is None:
+        if proc.poll() is None:  # a failed assertion: SIGKILL the supervisor, its roles must follow
             proc.kill()
+            proc.wait()
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline and (_actor_pids(run_dir, 0) or _actor_pids(run_dir, 1)):
+                time.sleep(0.5)
     assert proc.returncode == 0, err[-3000:]
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["stop_reason"].startswith("time budget")
@@ -102,3 +106,38 @@ def test_train_runs_restarts_an_actor_and_stops_on_budget(tmp_path, expert_file)
     assert "incarnation 1" in (run_dir / "logs" / "actor-1.log").read_text()
     assert (run_dir / "learner.ckpt").is_file(), "no checkpoint in the run folder"
     assert not _actor_pids(run_dir, 0) and not _actor_pids(run_dir, 1), "actors left running"
+
+
+def _role_pids(run_dir: Path) -> list[int]:
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            args = (proc / "cmdline").read_bytes().decode(errors="replace").split("\0")
+        except OSError:
+            continue
+        if proc.name.isdigit() and str(run_dir / "config.yaml") in args:
+            pids.append(int(proc.name))
+    return pids
+
+
+def test_roles_die_with_a_killed_supervisor(tmp_path, expert_file):
+    run_dir = tmp_path / "run"
+    cmd = [
+        sys.executable, "-m", "common.cli", "train", "--config", str(ROOT / "deploy/configs/default.yaml"),
+        "--expert", str(expert_file), "--actors", "1", "--minutes", "5", "--run-dir", str(run_dir),
+        "--set", "run.name=ci-orphans", "--set", "model.width=0.125",
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(_role_pids(run_dir)) < 3:
+        time.sleep(0.5)
+    assert len(_role_pids(run_dir)) == 3, "replay, learner and the actor did not all start"
+    proc.kill()
+    proc.wait()
+    deadline = time.monotonic() + 45
+    while time.monotonic() < deadline and _role_pids(run_dir):
+        time.sleep(0.5)
+    left = _role_pids(run_dir)
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert not left, "roles outlived their supervisor"
