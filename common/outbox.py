@@ -34,8 +34,10 @@ from common.wire import WireError, decode_ack, encode_transition
 class Outbox:
     """Unacknowledged payloads by sequence number, oldest first, with their last send time.
 
-    A payload is resent ``resend_seconds`` after it was sent, then with exponential backoff (×2 per resend,
-    up to ×16): when the replay is merely slow, resending everything would only deepen its queue."""
+    A payload is resent one timeout after it was sent, then with exponential backoff (×2 per resend, up to
+    ×16). The timeout is ``resend_seconds`` or four times the smoothed ack round trip, whichever is longer
+    (TCP's retransmission timer, with Karn's rule: only first sends are timed): when the replay is merely
+    slow, resending would only deepen its queue."""
 
     def __init__(self, capacity: int, resend_seconds: float) -> None:
         if capacity < 1:
@@ -47,6 +49,7 @@ class Outbox:
         self._items: OrderedDict[int, tuple[bytes, float, int]] = OrderedDict()  # payload, sent, resends
         self.resent = 0
         self.acked = 0
+        self.srtt = 0.0
 
     def __len__(self) -> int:
         return len(self._items)
@@ -60,20 +63,30 @@ class Outbox:
             raise ValueError(f"outbox is full ({self.capacity} unacknowledged transitions)")
         self._items[seq] = (payload, now, 0)
 
-    def ack(self, seqs: list[int]) -> int:
-        """Forget the acknowledged sequence numbers; returns how many were pending."""
+    def ack(self, seqs: list[int], now: float | None = None) -> int:
+        """Forget the acknowledged sequence numbers (timing their round trip when ``now`` is given); returns
+        how many were pending."""
         n = 0
         for s in seqs:
-            if self._items.pop(int(s), None) is not None:
-                n += 1
+            item = self._items.pop(int(s), None)
+            if item is None:
+                continue
+            n += 1
+            if now is not None and item[2] == 0:
+                rtt = now - item[1]
+                self.srtt = rtt if self.srtt == 0.0 else 0.875 * self.srtt + 0.125 * rtt
         self.acked += n
         return n
+
+    @property
+    def timeout(self) -> float:
+        return max(self.resend_seconds, 4.0 * self.srtt)
 
     def due(self, now: float) -> list[tuple[int, bytes]]:
         """Payloads whose resend time has come; their send time is reset to ``now``."""
         out = []
         for seq, (payload, sent, resends) in self._items.items():
-            if now - sent >= self.resend_seconds * 2 ** min(resends, 4):
+            if now - sent >= self.timeout * 2 ** min(resends, 4):
                 out.append((seq, payload, resends))
         for seq, payload, resends in out:
             self._items[seq] = (payload, now, resends + 1)
@@ -123,7 +136,7 @@ class TransitionSender:
         if ack.actor != self.actor or ack.incarnation != self.incarnation:
             return
         with self._cond:
-            self.outbox.ack(ack.seqs.tolist())
+            self.outbox.ack(ack.seqs.tolist(), time.monotonic())
             self._cond.notify_all()
 
     def _resend_loop(self) -> None:

@@ -262,3 +262,16 @@ def test_outbox_resends_with_backoff_and_forgets_acked():
     assert [s for s, _ in box.due(1.0)] == [0, 2]
     assert box.due(2.5) == [] and [s for s, _ in box.due(3.0)] == [0, 2]  # second resend after 2 s
     assert box.resent == 4
+
+
+def test_outbox_timeout_follows_the_ack_round_trip():
+    from common.outbox import Outbox
+
+    box = Outbox(capacity=8, resend_seconds=1.0)
+    for seq in range(4):
+        box.add(seq, b"p", now=0.0)
+    box.ack([0], now=3.0)  # a slow replay: 3 s round trip → timeout 12 s
+    assert box.timeout == 12.0 and box.due(11.0) == []
+    assert [s for s, _ in box.due(12.0)] == [1, 2, 3]
+    box.ack([1], now=12.5)  # resent: not timed (Karn's rule)
+    assert box.timeout == 12.0
