@@ -83,6 +83,12 @@ class Role:
         )
         if self.nice:
             os.setpriority(os.PRIO_PROCESS, self.proc.pid, self.nice)
+            # Each role leads its own session, hence (with sched_autogroup) its own scheduling group, where
+            # a process's nice value only ranks it against its group: the group's nice is what counts.
+            try:
+                Path(f"/proc/{self.proc.pid}/autogroup").write_text(str(self.nice))
+            except OSError:
+                pass
         log.close()
 
     def poll(self) -> int | None:
