@@ -89,7 +89,7 @@ def plot(result: dict, path: Path) -> list[tuple[float, int, float]]:
     ax.plot(xs, ys)
     ax.set_xlabel("wall time [min]")
     ax.set_ylabel("success rate (last 100 episodes)")
-    ax.set_ylim(0, 1)
+    ax.set_ylim(0, 1.05)
     ax.set_title(f"asrse3 train, 2s, {result['actors']} actors, CPU ({platform.node()})")
     ax.grid(alpha=0.3)
     fig.tight_layout()
