@@ -258,16 +258,35 @@ class Supervisor:
         self.stats = RunStats()
         self.stop = threading.Event()
         self.reason = ""
+        # A rerun into the same folder continues the run: the replay restores its log, the learner resumes
+        # from its checkpoint, and every actor starts past its last incarnation (the replay ignores
+        # transitions of an (actor, incarnation, seq) it already holds, so reusing one would lose data).
+        self.incarnations_path = run_dir / "incarnations.json"
+        path = self.incarnations_path
+        self.incarnations: dict[str, int] = json.loads(path.read_text()) if path.is_file() else {}
+        for role in self.actors:
+            if role.name in self.incarnations:
+                role.incarnation = int(self.incarnations[role.name]) + 1
+        if _latest_checkpoint(run_dir) is not None:
+            print(
+                f"asrse3 train: continuing the run in {run_dir} (use another --run-dir for a new one)",
+                file=sys.stderr,
+            )
 
     def _extra(self, role: Role) -> list[str]:
         if role.name.startswith("actor"):
             return ["--incarnation", str(role.incarnation)]
-        if role is self.learner and role.incarnation > 0 and (ckpt := _latest_checkpoint(self.run_dir)):
+        if role is self.learner and (ckpt := _latest_checkpoint(self.run_dir)):
             return ["--resume", str(ckpt)]
         return []
 
     def _start(self, role: Role) -> None:
         role.start(self._extra(role))
+        if role in self.actors:
+            self.incarnations[role.name] = role.incarnation
+            tmp = self.incarnations_path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(self.incarnations))
+            os.replace(tmp, self.incarnations_path)
 
     def _watch(self, role: Role) -> bool:
         """Restart ``role`` if it died; False when it exited cleanly or gave up."""

@@ -141,3 +141,25 @@ def test_roles_die_with_a_killed_supervisor(tmp_path, expert_file):
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     assert not left, "roles outlived their supervisor"
+
+
+def test_rerun_in_the_same_folder_continues_the_run(tmp_path, expert_file):
+    run_dir = tmp_path / "run"
+    cmd = [
+        sys.executable, "-m", "common.cli", "train", "--config", str(ROOT / "deploy/configs/default.yaml"),
+        "--expert", str(expert_file), "--actors", "1", "--minutes", "0.4", "--run-dir", str(run_dir), "--json",
+        "--set", "run.name=ci-rerun", "--set", "model.width=0.125", "--set", "learner.batch_size=8",
+        "--set", "learner.checkpoint_seconds=5",
+    ]  # fmt: skip
+    first = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert first.returncode == 0, first.stderr[-3000:]
+    before = json.loads((run_dir / "summary.json").read_text())
+    second = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert second.returncode == 0, second.stderr[-3000:]
+    after = json.loads((run_dir / "summary.json").read_text())
+    assert "continuing the run" in second.stderr
+    # the replay restored the first run's table and stored the second run's transitions next to them
+    assert after["replay"]["sizes"]["selfplay"] > before["replay"]["sizes"]["selfplay"] > 0
+    assert after["replay"]["duplicates"] == 0
+    assert json.loads((run_dir / "incarnations.json").read_text()) == {"actor-0": 1}
+    assert after["learner"]["step"] > before["learner"]["step"]
