@@ -26,9 +26,11 @@ def colormap(values: np.ndarray) -> np.ndarray:
 
         _VIRIDIS = (colormaps["viridis"](np.linspace(0.0, 1.0, 256))[:, :3] * 255).astype(np.uint8)
     v = np.asarray(values, dtype=np.float32)
-    lo, hi = float(np.nanmin(v)), float(np.nanmax(v))
-    idx = ((v - lo) / (hi - lo) * 255).astype(np.int64) if hi > lo else np.zeros(v.shape, np.int64)
-    return _VIRIDIS[np.clip(idx, 0, 255)]
+    lo, hi = float(v.min()), float(v.max())
+    if not hi > lo:  # constant (or NaN) map
+        return np.broadcast_to(_VIRIDIS[0], v.shape + (3,)).copy()
+    idx = ((v - lo) * np.float32(255.0 / (hi - lo))).astype(np.uint8)
+    return _VIRIDIS.take(idx, axis=0)
 
 
 def blueprint(actor_ids: list[int], level_names: list[str]):  # noqa: ANN201 - rerun.blueprint.Blueprint
