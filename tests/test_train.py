@@ -18,23 +18,29 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _actor_pids(run_dir: Path, actor_id: int) -> list[int]:
-    pids = []
+def _role_args(run_dir: Path) -> dict[int, list[str]]:
+    """Command lines of the processes started for the run in ``run_dir`` (they all read its config.yaml)."""
+    found = {}
     for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit():
-            continue
         try:
-            cmd = (proc / "cmdline").read_bytes().split(b"\0")
+            args = (proc / "cmdline").read_bytes().decode(errors="replace").split("\0")
         except OSError:
             continue
-        args = [c.decode(errors="replace") for c in cmd]
-        if (
-            "actor" in args
-            and str(run_dir) in args
-            and args[args.index("--id") + 1 : args.index("--id") + 2] == [str(actor_id)]
-        ):
-            pids.append(int(proc.name))
-    return pids
+        if proc.name.isdigit() and str(run_dir / "config.yaml") in args:
+            found[int(proc.name)] = args
+    return found
+
+
+def _role_pids(run_dir: Path) -> list[int]:
+    return list(_role_args(run_dir))
+
+
+def _actor_pids(run_dir: Path, actor_id: int) -> list[int]:
+    return [
+        pid
+        for pid, args in _role_args(run_dir).items()
+        if "actor" in args and "--id" in args and args[args.index("--id") + 1] == str(actor_id)
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -106,18 +112,6 @@ def test_train_runs_restarts_an_actor_and_stops_on_budget(tmp_path, expert_file)
     assert "incarnation 1" in (run_dir / "logs" / "actor-1.log").read_text()
     assert (run_dir / "learner.ckpt").is_file(), "no checkpoint in the run folder"
     assert not _actor_pids(run_dir, 0) and not _actor_pids(run_dir, 1), "actors left running"
-
-
-def _role_pids(run_dir: Path) -> list[int]:
-    pids = []
-    for proc in Path("/proc").iterdir():
-        try:
-            args = (proc / "cmdline").read_bytes().decode(errors="replace").split("\0")
-        except OSError:
-            continue
-        if proc.name.isdigit() and str(run_dir / "config.yaml") in args:
-            pids.append(int(proc.name))
-    return pids
 
 
 def test_roles_die_with_a_killed_supervisor(tmp_path, expert_file):
