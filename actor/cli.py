@@ -14,7 +14,7 @@ from common.dataset import DatasetError
 def _expert_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="asrse3 expert",
-        description="Generate expert transitions by deconstruction (ENVIRONMENTS.md §6) into a dataset file. "
+        description="Generate expert transitions by deconstruction (docs/environment.md §6) into a dataset file. "
         "Rerunning with the same arguments resumes an interrupted run; Ctrl-C keeps the finished episodes.",
     )
     ap.add_argument("--task", help="task id, e.g. 5h1 or ramp-h3 (default: env.task of the config)")
@@ -72,7 +72,7 @@ def actor_main(argv: list[str] | None = None) -> int:
 
     from actor.service import ActorService
 
-    ap = argparse.ArgumentParser(prog="asrse3 actor", description="run one actor process (DESIGN.md §7)")
+    ap = argparse.ArgumentParser(prog="asrse3 actor", description="run one actor process (docs/design.md §7)")
     ap.add_argument("--config", help="YAML run config")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     ap.add_argument("--id", type=int, required=True, help="actor id (0..actor.count-1)")

@@ -1,4 +1,4 @@
-"""Greedy evaluation of a checkpoint (METHOD.md §5 "separate greedy evaluation"), for ``asrse3 eval``.
+"""Greedy evaluation of a checkpoint (docs/method.md §5 "separate greedy evaluation"), for ``asrse3 eval``.
 
     result = evaluate(None, "runs/x/checkpoints/latest.ckpt", task="4h1", episodes=1000, workers=2, seed=0)
     result["success_rate"], result["ci95"], result["mean_length"], result["failures"]

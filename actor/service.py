@@ -1,4 +1,4 @@
-"""The actor process (DESIGN.md §7): one env, a CPU policy, transitions out through the outbox, stats out.
+"""The actor process (docs/design.md §7): one env, a CPU policy, transitions out through the outbox, stats out.
 
     service = ActorService(cfg, actor_id=3, incarnation=0, policy="learned")
     summary = service.run()        # until actor.episodes, SIGTERM/SIGINT, or a ``control`` stop
@@ -231,7 +231,7 @@ class ActorService:
         }
 
     def _expert_episode(self, env: Any, episode: int, sender: TransitionSender) -> dict[str, Any] | None:
-        """One deconstruction episode; its reversal is sent when it is valid (§6 of ENVIRONMENTS.md).
+        """One deconstruction episode; its reversal is sent when it is valid (§6 of docs/environment.md).
         None when a stop interrupted the sending."""
         from actor.env.expert import deconstruct, reverse
 

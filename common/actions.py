@@ -1,4 +1,4 @@
-"""The discrete action grids of METHOD.md §1 and the index <-> pose mapping, for both action spaces.
+"""The discrete action grids of docs/method.md §1 and the index <-> pose mapping, for both action spaces.
 
 An action is a vector of grid indices: (px, py, θ) in ``xyt`` and (px, py, θ, z, φ, ψ) in ``6dof``. The
 primitive is not part of it: the gripper state g decides PICK (g = 0) or PLACE (g = 1). Pixel (i, j) maps to

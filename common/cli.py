@@ -1,6 +1,6 @@
 """The ``asrse3`` command: a dispatcher that imports each role's CLI lazily, by name.
 
-Roles never import each other (DESIGN.md §2); naming them here as strings keeps it that way.
+Roles never import each other (docs/design.md §2); naming them here as strings keeps it that way.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Typed run configuration, loaded from YAML with ``--set a.b=c`` overrides.
 
-One file describes a run and every role reads the same file (DESIGN.md §9). Defaults follow METHOD.md §5
-and ENVIRONMENTS.md; unknown keys and values of the wrong type are errors that name the key, so a typo in a
+One file describes a run and every role reads the same file (docs/design.md §9). Defaults follow docs/method.md §5
+and docs/environment.md; unknown keys and values of the wrong type are errors that name the key, so a typo in a
 config never silently falls back to a default.
 """
 
@@ -51,7 +51,7 @@ class EnvConfig:
     perlin_noise: float = 0.0  # amplitude in metres; 0 disables it
     pick_z_offset: float = 0.015
     place_z_offset: float = 0.015
-    # Floating gripper (ENVIRONMENTS.md §2; env-core engineer)
+    # Floating gripper (docs/environment.md §2; env-core engineer)
     gripper_open_width: float = 0.065  # m between the open jaws (random shapes are up to 4.9 cm wide)
     approach_distance: float = 0.1  # m from the pre-pose to the pose, along the approach axis
     approach_steps: int = 20  # simulated approach / descent, decelerating to the pose
@@ -60,7 +60,7 @@ class EnvConfig:
     finger_speed: float = 0.5  # m/s per finger
     grip_force: float = 5.0  # N per finger
     gripper_max_force: float = 500.0  # N of the constraints that move the gripper and hold the grasp
-    # Initial placement and goal structures (ENVIRONMENTS.md §3, §6.1; tasks engineer)
+    # Initial placement and goal structures (docs/environment.md §3, §6.1; tasks engineer)
     scatter_padding: float = 0.045  # border padding of object centres
     scatter_padding_big: float = 0.06  # the same for bricks and roofs
     scatter_min_distance: float = 0.072
@@ -70,7 +70,7 @@ class EnvConfig:
     goal_base_gap_im: tuple[float, float] = (0.081, 0.084)  # the same for imdis/imran/imh2/imh3
     reset_settle_steps: int = 240  # cap on settling a freshly built scene (scatter or goal structure)
     goal_border_margin: float = 0.02  # a goal structure's footprint stays this far inside the workspace
-    # Ramp boards (ENVIRONMENTS.md §5)
+    # Ramp boards (docs/environment.md §5)
     ramp_board_size: tuple[float, float, float] = (0.4, 0.2, 0.01)  # along the strip, up the slope, thick
     ramp_inner_offset: tuple[float, float] = (0.02, 0.10)  # inner edge from the centre line, each side
     ramp_slope_deg: tuple[float, float] = (0.0, 30.0)
@@ -82,7 +82,7 @@ class ModelConfig:
     architecture: str = "asrse3"  # "asrse3" or "fcn"
     size: str = "compact"  # "paper" or "compact"
     width: float = 1.0  # channel multiplier (tests and CPU runs use < 1)
-    # Scale of the x-y-θ q2 input (f2 crop and in-hand image, metres → pixel units). METHOD.md scales only
+    # Scale of the x-y-θ q2 input (f2 crop and in-hand image, metres → pixel units). docs/method.md scales only
     # the 6-DOF crops (×300, to match the voxel counts); unscaled x-y-θ crops (0–0.03) left θ at chance in
     # our 2s pretraining, ×300 learns it. 1.0 gives the paper text's unscaled input.
     xyt_crop_scale: float = 300.0

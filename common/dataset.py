@@ -1,6 +1,6 @@
 """The expert dataset file: a header plus a sequence of independently checksummed, compressed chunks.
 
-Written by ``actor/`` (``asrse3 expert``), read by ``replay/`` and ``learner/`` (DESIGN.md §2). Layout,
+Written by ``actor/`` (``asrse3 expert``), read by ``replay/`` and ``learner/`` (docs/design.md §2). Layout,
 all integers little-endian (docs/dataset.md has the full description):
 
     file   = MAGIC (8 bytes) · u32 format version · u32 header length · u32 crc32(header) · header · chunk*

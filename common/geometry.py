@@ -1,4 +1,4 @@
-"""SE(3) helpers and the crop / rotated crop / voxel projection of METHOD.md §4, in batched numpy.
+"""SE(3) helpers and the crop / rotated crop / voxel projection of docs/method.md §4, in batched numpy.
 
 These are the single definition of f2..f5 and of the in-hand image H. The simulator calls them on one
 heightmap at a time (B = 1); ``learner.encoders`` re-implements them in batched torch and is tested against

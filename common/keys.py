@@ -1,4 +1,4 @@
-"""Zenoh key expressions of one run (DESIGN.md §3), all under the prefix ``asrse3/<run>/``.
+"""Zenoh key expressions of one run (docs/design.md §3), all under the prefix ``asrse3/<run>/``.
 
 Every role builds its keys through ``Keys(run_name)`` so that a typo in a key cannot split a run in two.
 Actor and role ids become one key chunk each, so they must be plain words (letters, digits, ``_ . -``).

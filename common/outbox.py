@@ -1,6 +1,6 @@
 """Actor-side delivery: a bounded outbox of unacknowledged transitions, resent until the replay acks them.
 
-DESIGN.md §5: at-least-once on the wire, exactly-once in the table. The replay appends an accepted transition
+docs/design.md §5: at-least-once on the wire, exactly-once in the table. The replay appends an accepted transition
 to its durable log before it acks it and ignores duplicates of (actor, incarnation, seq), so resending is
 always safe.
 

@@ -1,4 +1,4 @@
-"""``asrse3 train``: replay, learner and N actors on this host as supervised subprocesses (DESIGN.md §1, §9).
+"""``asrse3 train``: replay, learner and N actors on this host as supervised subprocesses (docs/design.md §1, §9).
 
 The supervisor writes the resolved config into the run folder, starts every role with the same CLI the
 cluster uses, and holds the Zenoh session the one-host peers meet through (they connect to its loopback

@@ -1,4 +1,4 @@
-"""Zenoh session helpers every role uses, and ``asrse3 router`` (DESIGN.md §1, §3).
+"""Zenoh session helpers every role uses, and ``asrse3 router`` (docs/design.md §1, §3).
 
 - ``open_session(transport_cfg)`` opens a session in ``peer``, ``client`` or ``router`` mode with multicast
   scouting off and explicit endpoints. Peers on one host listen on ``tcp/127.0.0.1:0`` (a free loopback

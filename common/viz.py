@@ -1,4 +1,4 @@
-"""Rerun logging for every role (DESIGN.md §8): entity paths, the blueprint, and cheap, rate-limited logging.
+"""Rerun logging for every role (docs/design.md §8): entity paths, the blueprint, and cheap, rate-limited logging.
 
 Every process of a run logs into one recording (``recording_id`` = the run name), so a viewer merges the
 actors' images and the learner's curves. Sinks: a running viewer (``viz.connect``, gRPC url) or an .rrd file

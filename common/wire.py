@@ -1,4 +1,4 @@
-"""The wire format every role speaks (DESIGN.md §4): msgpack maps, arrays as ``[dtype, shape, raw bytes]``.
+"""The wire format every role speaks (docs/design.md §4): msgpack maps, arrays as ``[dtype, shape, raw bytes]``.
 
 Every message is a msgpack map (``use_bin_type=True``) with ``v`` (``VERSION``) and ``kind``; optionally the
 whole map is zstd level 1 compressed (``compress=True``), which decoders detect by the zstd frame magic.

@@ -227,7 +227,7 @@ class Policy:
 
 
 class Agent(Policy):
-    """Policy + target networks, TD/imitation losses and Adam per network (METHOD.md §3, §5)."""
+    """Policy + target networks, TD/imitation losses and Adam per network (docs/method.md §3, §5)."""
 
     def __init__(self, cfg, device: str | None = None, precision: str | None = None) -> None:  # noqa: ANN001
         super().__init__(cfg, device, precision)

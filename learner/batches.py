@@ -1,4 +1,4 @@
-"""Batch sources for the learner, each prefetched by a background thread (DESIGN.md §5, §6).
+"""Batch sources for the learner, each prefetched by a background thread (docs/design.md §5, §6).
 
 - ``ExpertBatches``: uniform, with-replacement batches from an expert dataset held in memory. Batch ``k``
   depends only on (seed, k) (a counter-based stream), so a resumed run draws exactly the batches the

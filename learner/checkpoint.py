@@ -1,4 +1,4 @@
-"""Versioned, self-describing learner checkpoints, written atomically (DESIGN.md §6).
+"""Versioned, self-describing learner checkpoints, written atomically (docs/design.md §6).
 
 Layout (integers little-endian):
 

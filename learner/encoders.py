@@ -1,4 +1,4 @@
-"""Batched torch versions of f2..f5 and the in-hand images (METHOD.md §4), on the input's device.
+"""Batched torch versions of f2..f5 and the in-hand images (docs/method.md §4), on the input's device.
 
 They re-implement ``common/geometry.py`` (the single definition; read its docstring for the conventions:
 crop offsets, bilinear zero padding, float32 voxel thresholds, the nearest-index rule with ROUND_BIAS, hole

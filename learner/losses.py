@@ -1,4 +1,4 @@
-"""TD targets and losses of METHOD.md §3, vectorised over the batch (no per-sample loops).
+"""TD targets and losses of docs/method.md §3, vectorised over the batch (no per-sample loops).
 
 Shapes: q (B, N) is one level's Q vector of the selected head (q1: the H·W pixels; FCN: all 8·H·W values),
 expert_action (B,) int64, is_expert (B,) bool. Margin and ADET terms count expert samples only; a batch
@@ -99,7 +99,7 @@ def huber_td(prediction: torch.Tensor, target: torch.Tensor, delta: float = 1.0)
 def bootstrap(
     reward: torch.Tensor, done: torch.Tensor, next_value: torch.Tensor, gamma: float
 ) -> torch.Tensor:
-    """r + γ·(1 − done)·V(s'): the n-step target of every level (METHOD.md §3), and the 1-step target of the
+    """r + γ·(1 − done)·V(s'): the n-step target of every level (docs/method.md §3), and the 1-step target of the
     last level (paper appendix C, Eqs. 6 and 7) with V(s') = max_a Q̄1(s', a)."""
     return reward.float() + gamma * (1.0 - done.float()) * next_value.float()
 

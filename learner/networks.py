@@ -1,6 +1,6 @@
-"""The Q networks of METHOD.md §2: the q1 residual U-Net with in-hand fusion, the q2..q5 heads, the FCN baseline.
+"""The Q networks of docs/method.md §2: the q1 residual U-Net with in-hand fusion, the q2..q5 heads, the FCN baseline.
 
-Importable by the actor without the training service (DESIGN.md §2). ``build_networks(cfg)`` is the factory;
+Importable by the actor without the training service (docs/design.md §2). ``build_networks(cfg)`` is the factory;
 ``arch_hash(cfg)`` names the architecture in the weights wire format so an actor can refuse foreign weights.
 
 Reference ("paper") sizes reproduce the authors' parameter counts exactly: q1 9,861,506 (C_h = 1) /

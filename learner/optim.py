@@ -1,4 +1,4 @@
-"""Device, precision and optimiser choices of METHOD.md §5 and DESIGN.md §6.
+"""Device, precision and optimiser choices of docs/method.md §5 and docs/design.md §6.
 
 Adam per network with coupled L2 weight decay (torch's ``Adam(weight_decay=…)``) and element-wise gradient
 clamping. Precision ``auto`` means bf16 autocast on both CPU and CUDA (measured ~5× faster than fp32 on this

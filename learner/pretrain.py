@@ -1,4 +1,4 @@
-"""In-process pretraining on an expert dataset (``asrse3 pretrain``; METHOD.md §5).
+"""In-process pretraining on an expert dataset (``asrse3 pretrain``; docs/method.md §5).
 
 Expert-only batches drawn uniformly (``ExpertBatches``: batch k depends only on (run.seed, k)), one
 ``Agent.update`` per batch, a progress line, atomic checkpoints every ``learner.checkpoint_seconds`` and at

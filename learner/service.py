@@ -1,4 +1,4 @@
-"""The learner service (DESIGN.md §6): train on batches sampled by the replay, publish weights, checkpoint.
+"""The learner service (docs/design.md §6): train on batches sampled by the replay, publish weights, checkpoint.
 
 One loop in the main thread: take the next prefetched batch (``ReplayBatches``: ``pretrain`` phase for the
 first ``learner.pretrain_steps`` steps, ``selfplay`` after; a *retry* reply from the replay's rate limiter

@@ -1,4 +1,4 @@
-"""Per-actor delivery state: which (incarnation, seq) were accepted, so duplicates are ignored (DESIGN.md §5).
+"""Per-actor delivery state: which (incarnation, seq) were accepted, so duplicates are ignored (docs/design.md §5).
 
 Actors number their transitions 0, 1, 2, ... per incarnation and resend until acknowledged. For each actor
 the replay keeps its newest incarnation, the count ``contiguous`` of sequence numbers accepted without a gap

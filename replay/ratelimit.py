@@ -1,4 +1,4 @@
-"""Samples-per-insert rate limiting (Reverb's idea, DESIGN.md §5): it slows the learner, never the actors.
+"""Samples-per-insert rate limiting (Reverb's idea, docs/design.md §5): it slows the learner, never the actors.
 
 In the self-play phase a sample request of n transitions is served only when the tables hold ``min_size``
 transitions and ``samples + n <= (samples_per_insert + error) · inserts``, where ``inserts`` counts

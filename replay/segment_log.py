@@ -1,4 +1,4 @@
-"""Append-only, checksummed segment files: the replay's durable log (DESIGN.md §5).
+"""Append-only, checksummed segment files: the replay's durable log (docs/design.md §5).
 
 A log is a folder of ``seg-<n>.log`` files. Each file is a sequence of frames::
 

@@ -1,6 +1,6 @@
 """Replay tables: preallocated arrays, observation frames stored once, float16 heights, batch sampling.
 
-DESIGN.md §5. A ``Table`` keeps transitions as rows of small arrays (frame indices, action, reward, ...) and
+docs/design.md §5. A ``Table`` keeps transitions as rows of small arrays (frame indices, action, reward, ...) and
 observations (heightmap, in-hand image, holding) in a separate frame pool. Within an episode the ``next_obs``
 of step t is the ``obs`` of step t+1, so consecutive transitions of one actor share that frame: each step
 stores one frame instead of two. Frames are reference counted and come from a LIFO free list, so the pool's

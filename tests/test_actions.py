@@ -1,4 +1,4 @@
-"""Action grids of METHOD.md §1: index <-> pose round trips, circular θ snapping, pixel centres, validation."""
+"""Action grids of docs/method.md §1: index <-> pose round trips, circular θ snapping, pixel centres, validation."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""BlockEnv / make: the interface of ENVIRONMENTS.md §7, input validation, determinism, a scripted stack."""
+"""BlockEnv / make: the interface of docs/environment.md §7, input validation, determinism, a scripted stack."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Numpy geometry of METHOD.md §4: crops, rotated crops, voxel projections, rotations."""
+"""Numpy geometry of docs/method.md §4: crops, rotated crops, voxel projections, rotations."""
 
 import numpy as np
 

@@ -1,5 +1,5 @@
 """Tasks: specs, object sampling, scatter, goal structures and the success/validity predicates, all checked
-on real pybullet scenes (hand-built positives and negatives for every task, ENVIRONMENTS.md §3–§6.1)."""
+on real pybullet scenes (hand-built positives and negatives for every task, docs/environment.md §3–§6.1)."""
 
 from __future__ import annotations
 

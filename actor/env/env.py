@@ -1,7 +1,7 @@
 """``BlockEnv``: one block-construction task in its own pybullet world, stepped with grid actions.
 
 An action is a vector of grid indices (``common.actions.ActionGrid``); the gripper state g decides the
-primitive (g = 0 → PICK, g = 1 → PLACE). In x-y-θ the height is the heuristic of ENVIRONMENTS.md §2; in
+primitive (g = 0 → PICK, g = 1 → PLACE). In x-y-θ the height is the heuristic of docs/environment.md §2; in
 6-DOF it comes from the grid with φ and ψ. After each primitive the scene settles, the task decides success
 or invalidity, and the heightmap is rendered once for the observation.
 """
@@ -34,7 +34,7 @@ NOISE_CELLS = 6
 
 
 class BlockEnv:
-    """One task's environment; see the module docstring and ENVIRONMENTS.md §7 for the interface."""
+    """One task's environment; see the module docstring and docs/environment.md §7 for the interface."""
 
     def __init__(self, spec: tasks.TaskSpec, cfg: EnvConfig, seed: int) -> None:
         self.spec, self.cfg = spec, cfg
@@ -192,7 +192,7 @@ class BlockEnv:
         return proj[0].astype(np.float32)
 
     def heuristic_z(self, heightmap: np.ndarray, px: int, py: int, primitive: str) -> float:
-        """ENVIRONMENTS.md §2: the max height in a window around (px, py), minus the pick offset (at least
+        """docs/environment.md §2: the max height in a window around (px, py), minus the pick offset (at least
         PICK_MIN_Z) or plus the place offset; the window widens when placing a held brick or roof."""
         half = PICK_WINDOW
         if primitive == "place" and self.holding is not None:

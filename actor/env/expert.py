@@ -1,4 +1,4 @@
-"""Expert demonstrations by deconstruction (ENVIRONMENTS.md §6): take the goal apart, then play it backwards.
+"""Expert demonstrations by deconstruction (docs/environment.md §6): take the goal apart, then play it backwards.
 
 No construction planner per task: the env builds the task's goal structure, a generic policy removes the
 highest free object and puts it on free floor until the scene is scattered, and the episode reversed is a

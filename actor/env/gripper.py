@@ -1,4 +1,4 @@
-"""A free-floating parallel-jaw gripper and the PICK / PLACE primitives of ENVIRONMENTS.md §2.
+"""A free-floating parallel-jaw gripper and the PICK / PLACE primitives of docs/environment.md §2.
 
 Frame: the gripper's origin is its tool point (between the finger pads, ``FINGER_TIP`` above the tips);
 its z axis is the approach direction and its y axis the closing direction of the jaws. For an action pose

@@ -1,4 +1,4 @@
-"""The construction objects of ENVIRONMENTS.md §3, built procedurally in one pybullet client.
+"""The construction objects of docs/environment.md §3, built procedurally in one pybullet client.
 
 Every object is a single-link multibody whose body frame sits at the centre of its bounding box, so
 ``half_extents`` are the box half sizes in that frame and an object's "centre" is its base position. The
@@ -149,7 +149,7 @@ def spawn_object(
 
     params: random → ``mesh_id`` (default: drawn from ``rng``), and ``height`` (m, total) or ``z_scale``
     (default 1); random_brick → ``size`` = (length, width, height) m (default: drawn from ``rng`` in the
-    ranges of ENVIRONMENTS.md §3). Other kinds take none.
+    ranges of docs/environment.md §3). Other kinds take none.
     """
     unknown = set(params) - PARAMS.get(kind, set())
     if unknown:

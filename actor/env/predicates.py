@@ -1,4 +1,4 @@
-"""Spatial relations between settled objects: touching, on top of, upright, in between (ENVIRONMENTS.md §4).
+"""Spatial relations between settled objects: touching, on top of, upright, in between (docs/environment.md §4).
 
 The success checks of every task are compositions of these relations. One ``Scene`` reads all poses and
 contacts once (after a collision-detection pass), so all relations of one check see the same state.

@@ -1,4 +1,4 @@
-"""The ramp workspace (ENVIRONMENTS.md §5): two static parallel boards rising outward from a flat strip.
+"""The ramp workspace (docs/environment.md §5): two static parallel boards rising outward from a flat strip.
 
 Frame: the strip's centre line passes through the workspace centre along u = (cos yaw, sin yaw); n = (−sin
 yaw, cos yaw) points across it. Board 0 lies on the +n side, board 1 on the −n side. Each board's inner
@@ -110,7 +110,7 @@ class Ramp:
 
 
 def sample_ramp(rng: np.random.Generator, cfg: EnvConfig) -> Ramp:
-    """Draw one episode's board parameters (ENVIRONMENTS.md §5)."""
+    """Draw one episode's board parameters (docs/environment.md §5)."""
     lo, hi = np.deg2rad(cfg.ramp_slope_deg[0]), np.deg2rad(cfg.ramp_slope_deg[1])
     inner = rng.uniform(*cfg.ramp_inner_offset, size=2)
     slope = rng.uniform(lo, hi, size=2)

@@ -1,4 +1,4 @@
-"""The block-construction tasks (ENVIRONMENTS.md §3–§6.1): objects, initial scatter, goal structures, success.
+"""The block-construction tasks (docs/environment.md §3–§6.1): objects, initial scatter, goal structures, success.
 
 Each task names its objects (big ones first: the scatter places them first), its step cap, whether it uses the
 ramp workspace, and the flat task whose success rule and goal structure it shares (``structure``: a ramp task
@@ -30,13 +30,13 @@ from common.geometry import euler_zyx, quaternion_from_matrix
 
 BIG_KINDS = frozenset({"brick", "roof", "random_brick"})
 LONG_KINDS = BIG_KINDS  # long axis = body y
-# Shape heights of the improvise tasks (ENVIRONMENTS.md §4, the paper's appendix).
+# Shape heights of the improvise tasks (docs/environment.md §4, the paper's appendix).
 IMDIS_TALL_PROBABILITY = 0.25  # z_scale 2 (else 1)
 IMDIS_TALL_MIN_HEIGHT = 0.0215  # between the ≈1.43 cm (z_scale 1) and ≈2.86 cm (z_scale 2) shapes
 IMRAN_BASE_HEIGHT = 0.045  # each base pair: heights s and 0.045 − s
 IMRAN_LOW_HEIGHT = (0.015, 0.03)  # s ~ U(1.5, 3) cm
 IMH_HEIGHT = (0.03, 0.033)
-# Success thresholds on the roof centre's height and tilt (ENVIRONMENTS.md §4).
+# Success thresholds on the roof centre's height and tilt (docs/environment.md §4).
 IMDIS_ROOF_MIN_Z = 0.042
 IMRAN_ROOF_MIN_Z = 0.054
 IMRAN_ROOF_MAX_TILT = np.deg2rad(9.0)
@@ -165,7 +165,7 @@ def _sample_positions(
     taken: Sequence[tuple[np.ndarray, bool]] = (),
 ) -> np.ndarray:
     """x-y positions for ``objs`` (in order), uniform within the padded workspace, at least the minimum
-    pairwise distance from each other and from ``taken`` (xy, big) (ENVIRONMENTS.md §3); (n, 2)."""
+    pairwise distance from each other and from ``taken`` (xy, big) (docs/environment.md §3); (n, 2)."""
     placed_xy = [np.asarray(xy, dtype=float) for xy, _ in taken]
     placed_big = [big for _, big in taken]
     lo_ws = np.array([cfg.workspace_x[0], cfg.workspace_y[0]])
@@ -230,7 +230,7 @@ def _scatter_positions(
 
 
 def scatter(world: World, spec: TaskSpec, rng: np.random.Generator, cfg: EnvConfig) -> list[SimObject]:
-    """A construction episode's initial scene (ENVIRONMENTS.md §3, §5), settled; objects in spec order.
+    """A construction episode's initial scene (docs/environment.md §3, §5), settled; objects in spec order.
 
     On the floor objects drop from ``drop_height``; on a board they are set down flat on the slope just
     above it (LEVEL_GAP), since a 2 cm drop makes the prisms tumble down slopes steeper than 20°. A scene
@@ -427,7 +427,7 @@ def _layers(spec: TaskSpec, objs: Sequence[SimObject]) -> tuple[list[_Pair | _Sp
 
 
 def build_goal(world: World, spec: TaskSpec, rng: np.random.Generator, cfg: EnvConfig) -> list[SimObject]:
-    """A deconstruction episode's start (ENVIRONMENTS.md §6.1): the goal structure at a random floor pose
+    """A deconstruction episode's start (docs/environment.md §6.1): the goal structure at a random floor pose
     (on the strip between the boards for ramp tasks), settled; objects in spec order. Physics can spoil the
     structure: the caller checks ``is_success`` and retries with fresh randomness."""
     ramp, objs = _start_episode(world, spec, rng, cfg)
@@ -531,7 +531,7 @@ _SUCCESS: dict[str, Callable[[Scene, dict[str, list[SimObject]]], bool]] = {
 
 
 def is_success(world: World, spec: TaskSpec, objects: Sequence[SimObject]) -> bool:
-    """Whether the settled scene shows the task's goal structure (ENVIRONMENTS.md §4).
+    """Whether the settled scene shows the task's goal structure (docs/environment.md §4).
 
     Roofs and triangles must also be upright, so a tipped roof leaning on the bases never counts.
     """

@@ -1,4 +1,4 @@
-"""The pybullet world of ENVIRONMENTS.md §1: floor, physics settings, adaptive settling and the cameras.
+"""The pybullet world of docs/environment.md §1: floor, physics settings, adaptive settling and the cameras.
 
 One ``World`` owns one DIRECT client. The heightmap is an orthographic top-down depth render by the CPU
 tiny renderer, linearised as dist = P[14] / (2d − 1 + P[10]) (the renderer stores depth perspective-style

@@ -1,4 +1,4 @@
-# The paper's x-y-θ recipe (METHOD.md §5) for a GPU learner: reference-size networks, 10k pretraining
+# The paper's x-y-θ recipe (docs/method.md §5) for a GPU learner: reference-size networks, 10k pretraining
 # steps on 50k expert transitions, then self-play. Change env.task to 4s, 5h1, h4, imdis, imran, ...
 run:
   name: paper-xyt
