@@ -17,6 +17,7 @@ import torch
 
 from common.actions import ActionGrid
 from common.config import Config
+from common.errors import Asrse3Error
 from common.transition import Observation
 from common.wire import Weights, decode_weights
 from learner.agent import ActResult, Policy
@@ -24,7 +25,7 @@ from learner.agent import ActResult, Policy
 POLICIES = ("learned", "random", "expert")
 
 
-class ArchitectureMismatch(ValueError):
+class ArchitectureMismatch(Asrse3Error, ValueError):
     """A weights message (or checkpoint) was made for networks of another architecture."""
 
 

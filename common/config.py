@@ -16,8 +16,10 @@ from typing import Any
 
 import yaml
 
+from common.errors import Asrse3Error
 
-class ConfigError(ValueError):
+
+class ConfigError(Asrse3Error, ValueError):
     """A config file or override is malformed; the message names the offending key."""
 
 

@@ -28,6 +28,7 @@ import msgpack
 import numpy as np
 import zstandard
 
+from common.errors import Asrse3Error
 from common.transition import TransitionBatch, in_hand_channels
 
 MAGIC = b"ASRSE3DS"
@@ -55,7 +56,7 @@ _DTYPES = {
 _REQUIRED_HEADER = ("task", "action_space")
 
 
-class DatasetError(ValueError):
+class DatasetError(Asrse3Error, ValueError):
     """A dataset file that cannot be read or appended to; the message names the file and the problem."""
 
 

@@ -38,6 +38,7 @@ import numpy as np
 import zstandard
 
 from common.actions import grid_from_config
+from common.errors import Asrse3Error
 from common.keys import check_chunk
 from common.transition import Observation, Transition, TransitionBatch, in_hand_channels
 
@@ -55,7 +56,7 @@ _INT_DTYPES = ("<i8", "<i4", "<i2", "|i1", "<u2", "|u1")
 _TENSOR_DTYPES = ("<f4", "<f2", "<f8", "<i8", "<i4", "|b1", "|u1")
 
 
-class WireError(ValueError):
+class WireError(Asrse3Error, ValueError):
     """A message that does not decode or does not match the run's spec; the message says why."""
 
 

@@ -28,6 +28,7 @@ import msgpack
 import torch
 
 from common.config import Config
+from common.errors import Asrse3Error
 from learner.networks import arch_hash, net_spec
 
 MAGIC = b"ASRSE3CK"
@@ -35,7 +36,7 @@ FORMAT_VERSION = 1
 _PREAMBLE = struct.Struct("<8sIII")  # magic, format version, header length, header crc32
 
 
-class CheckpointError(ValueError):
+class CheckpointError(Asrse3Error, ValueError):
     """A checkpoint that cannot be read or does not fit this config; the message names the file."""
 
 
