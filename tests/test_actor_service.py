@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -22,6 +21,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from conftest import free_port
 
 from common.config import TransportConfig, load_config
 from common.keys import Keys
@@ -37,12 +37,6 @@ from common.wire import (
 from learner.agent import Agent
 
 TINY = {"model": {"width": 0.125}, "learner": {"device": "cpu"}, "env": {"task": "2s"}}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_for(cond, timeout: float, what: str, proc: subprocess.Popen | None = None, log: Path | None = None):

@@ -3,26 +3,20 @@
 import numpy as np
 import pytest
 import torch
+from conftest import block_scene, tiny_config
 
 from common import geometry as G
 from common.actions import grid_from_config
-from common.config import load_config
 from common.transition import Observation, TransitionBatch
 from learner.agent import Agent, Policy, evaluate_chain, greedy_chain, select_head
 
-WIDTH = "model.width=0.125"
-
 
 def make_cfg(*overrides):
-    return load_config(None, ["learner.precision=fp32", "learner.device=cpu", WIDTH, *overrides])
+    return tiny_config("learner.precision=fp32", *overrides)
 
 
 def scene(rng, b):
-    hm = (rng.random((b, 90, 90)) * 0.005).astype(np.float32)
-    for i in range(b):
-        r, c = rng.integers(10, 70, 2)
-        hm[i, r : r + 10, c : c + 10] += 0.03
-    return hm
+    return block_scene(rng, b, blocks=1, noise=0.005)
 
 
 def make_batch(cfg, b, rng, expert=None):
@@ -284,7 +278,7 @@ def test_weights_round_trip_and_arch_refusal():
 
 def test_bf16_update_keeps_losses_fp32_and_finite():
     torch.manual_seed(0)
-    cfg = load_config(None, ["learner.precision=bf16", "learner.device=cpu", WIDTH])
+    cfg = tiny_config("learner.precision=bf16")
     agent = Agent(cfg)
     batch = make_batch(cfg, 4, np.random.default_rng(11))
     assert agent.nets.channels_last

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import random_batch
 
 from common.dataset import (
     FLOAT16_TOLERANCE,
@@ -18,28 +19,7 @@ from common.dataset import (
     read_dataset,
     scan_dataset,
 )
-from common.transition import TransitionBatch, in_hand_channels
-
-
-def _batch(
-    rng: np.random.Generator, rows: int, action_space: str = "xyt", top: float = 0.12
-) -> TransitionBatch:
-    c = in_hand_channels(action_space)
-    n = 3 if action_space == "xyt" else 6
-    hm = rng.uniform(0.0, top, (rows, 90, 90)).astype(np.float32)
-    return TransitionBatch(
-        heightmap=hm,
-        in_hand=rng.uniform(0.0, top, (rows, c, 24, 24)).astype(np.float32),
-        holding=rng.random(rows) < 0.5,
-        action=rng.integers(0, 8, (rows, n)),
-        reward=(rng.random(rows) < 0.2).astype(np.float32),
-        done=rng.random(rows) < 0.2,
-        next_heightmap=np.roll(hm, 1, axis=0),
-        next_in_hand=rng.uniform(0.0, top, (rows, c, 24, 24)).astype(np.float32),
-        next_holding=rng.random(rows) < 0.5,
-        step_left=rng.integers(0, 10, rows),
-        expert=np.ones(rows, dtype=bool),
-    )
+from common.transition import TransitionBatch
 
 
 def _header(action_space: str = "xyt") -> dict:
@@ -55,7 +35,7 @@ def _write(path: Path, batches: list[TransitionBatch], action_space: str = "xyt"
 @pytest.mark.parametrize("action_space", ["xyt", "6dof"])
 def test_round_trip_keeps_values_and_counts(tmp_path: Path, action_space: str) -> None:
     rng = np.random.default_rng(0)
-    batches = [_batch(rng, 5, action_space), _batch(rng, 3, action_space)]
+    batches = [random_batch(rng, 5, action_space), random_batch(rng, 3, action_space)]
     path = tmp_path / "d.expert"
     _write(path, batches, action_space)
     header, got = read_dataset(path)
@@ -75,7 +55,7 @@ def test_round_trip_keeps_values_and_counts(tmp_path: Path, action_space: str) -
 
 def test_float16_only_within_tolerance(tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
-    low, high = _batch(rng, 4, top=0.12), _batch(rng, 4, top=0.3)
+    low, high = random_batch(rng, 4, top=0.12), random_batch(rng, 4, top=0.3)
     # float16 values in [0.25, 0.3] m are 0.24 mm apart, so some round by > 0.1 mm: float32, kept exactly.
     high.heightmap[:] = rng.uniform(0.25, 0.3, high.heightmap.shape).astype(np.float32)
     _write(tmp_path / "low", [low])
@@ -89,7 +69,7 @@ def test_float16_only_within_tolerance(tmp_path: Path) -> None:
 
 def test_bad_magic_and_version_name_the_file(tmp_path: Path) -> None:
     path = tmp_path / "d.expert"
-    _write(path, [_batch(np.random.default_rng(2), 2)])
+    _write(path, [random_batch(np.random.default_rng(2), 2)])
     raw = bytearray(path.read_bytes())
     bad = tmp_path / "bad_magic.expert"
     bad.write_bytes(b"NOTADATA" + raw[8:])
@@ -107,7 +87,7 @@ def test_bad_magic_and_version_name_the_file(tmp_path: Path) -> None:
 def test_truncated_and_corrupt_chunks_are_reported(tmp_path: Path) -> None:
     rng = np.random.default_rng(3)
     path = tmp_path / "d.expert"
-    _write(path, [_batch(rng, 2), _batch(rng, 2)])
+    _write(path, [random_batch(rng, 2), random_batch(rng, 2)])
     scan = scan_dataset(path)
     second = scan.chunks[1].offset
     raw = path.read_bytes()
@@ -126,7 +106,7 @@ def test_truncated_and_corrupt_chunks_are_reported(tmp_path: Path) -> None:
 
 
 def test_append_rejects_wrong_shapes(tmp_path: Path) -> None:
-    batch = _batch(np.random.default_rng(4), 2, "xyt")
+    batch = random_batch(np.random.default_rng(4), 2, "xyt")
     with DatasetWriter(tmp_path / "d.expert", _header("6dof")) as w:
         with pytest.raises(DatasetError, match=r"d\.expert.*wrong shape for 'in_hand'"):
             w.append(batch)
@@ -134,7 +114,7 @@ def test_append_rejects_wrong_shapes(tmp_path: Path) -> None:
 
 def test_resume_truncates_the_torn_tail_and_appends(tmp_path: Path) -> None:
     rng = np.random.default_rng(5)
-    batches = [_batch(rng, 3) for _ in range(3)]
+    batches = [random_batch(rng, 3) for _ in range(3)]
     path = tmp_path / "d.expert"
     _write(path, batches)
     third = scan_dataset(path).chunks[2].offset
@@ -151,7 +131,7 @@ def test_resume_truncates_the_torn_tail_and_appends(tmp_path: Path) -> None:
 
 def test_resume_refuses_a_different_header(tmp_path: Path) -> None:
     path = tmp_path / "d.expert"
-    _write(path, [_batch(np.random.default_rng(6), 2)])
+    _write(path, [random_batch(np.random.default_rng(6), 2)])
     other = make_header("4s", "xyt", {"env": {"task": "4s"}}, {})
     with pytest.raises(DatasetError, match=r"cannot resume .*d\.expert"):
         DatasetWriter(path, other, resume=True)

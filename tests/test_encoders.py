@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from conftest import block_scene
 
 from common import geometry as G
 from common.actions import ActionGrid
@@ -10,16 +11,6 @@ from learner import encoders as E
 
 GRID = ActionGrid("6dof")
 RES = GRID.resolution
-
-
-def scene(rng, b):
-    """Random heightmaps with noise and a few box-shaped blocks (sharp edges exercise the rounding rules)."""
-    hm = (rng.random((b, 90, 90)) * 0.01).astype(np.float32)
-    for i in range(b):
-        for _ in range(3):
-            r, c, h, w = rng.integers(0, 80), rng.integers(0, 80), rng.integers(5, 30), rng.integers(5, 30)
-            hm[i, r : r + h, c : c + w] += rng.uniform(0.02, 0.09)
-    return hm
 
 
 def random_actions(rng, b):
@@ -33,7 +24,7 @@ def T(x):
 
 def test_crop_and_rotated_crop_match_numpy():
     rng = np.random.default_rng(1)
-    hm = scene(rng, 32)
+    hm = block_scene(rng, 32)
     a = random_actions(rng, 32)
     a[:4, :2] = [[0, 0], [89, 89], [0, 89], [45, 3]]
     th = GRID.thetas[a[:, 2]]
@@ -52,7 +43,7 @@ def test_projection_matches_numpy_on_every_grid_rotation():
     rng = np.random.default_rng(2)
     th, ph, ps = (g.ravel() for g in np.meshgrid(GRID.thetas, GRID.phis, GRID.psis, indexing="ij"))
     b = th.shape[0]
-    hm = scene(rng, b)
+    hm = block_scene(rng, b)
     px, py = rng.integers(0, 90, b), rng.integers(0, 90, b)
     z = GRID.zs[rng.integers(0, 16, b)]
     want = G.projection(hm, px, py, z, th, ph, ps, RES)
@@ -63,7 +54,7 @@ def test_projection_matches_numpy_on_every_grid_rotation():
 
 def test_level_encoder_matches_numpy_with_6dof_scaling():
     rng = np.random.default_rng(3)
-    hm = scene(rng, 16)
+    hm = block_scene(rng, 16)
     a = random_actions(rng, 16)
     enc = E.LevelEncoder(GRID)
     th, z, ph = GRID.thetas[a[:, 2]], GRID.zs[a[:, 3]], GRID.phis[a[:, 4]]
@@ -91,7 +82,7 @@ def test_level_encoder_matches_numpy_with_6dof_scaling():
 
 def test_in_hand_images_match_numpy():
     rng = np.random.default_rng(4)
-    hm = scene(rng, 8)
+    hm = block_scene(rng, 8)
     a = random_actions(rng, 8)
     th, z, ph, ps = GRID.thetas[a[:, 2]], GRID.zs[a[:, 3]], GRID.phis[a[:, 4]], GRID.psis[a[:, 5]]
     got = E.in_hand_xyt(T(hm), T(a[:, 0]), T(a[:, 1]), T(th)).numpy()

@@ -6,6 +6,7 @@ import json
 
 import pytest
 import torch
+from conftest import tiny_config
 
 from actor.cli import eval_main
 from actor.evaluate import evaluate, read_policy_state, wilson_interval
@@ -14,19 +15,12 @@ from common.config import load_config
 from learner.agent import Agent
 from learner.checkpoint import CheckpointError, save_checkpoint
 
-TINY = ["model.width=0.125", "learner.device=cpu", "env.task=2s"]
-
-
-@pytest.fixture(autouse=True)
-def _keep_torch_threads():
-    threads = torch.get_num_threads()
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("keep_torch_threads")
 
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    cfg = load_config(None, TINY)
+    cfg = tiny_config("env.task=2s")
     torch.manual_seed(0)
     agent = Agent(cfg)
     path = tmp_path_factory.mktemp("ckpt") / "tiny.ckpt"
@@ -87,7 +81,7 @@ def test_eval_refuses_bad_input(checkpoint, tmp_path, capsys):
 
 
 def test_read_policy_state_returns_the_online_nets(tmp_path):
-    cfg = load_config(None, TINY)
+    cfg = tiny_config("env.task=2s")
     agent = Agent(cfg)
     with torch.no_grad():
         for p in agent.target.parameters():

@@ -7,12 +7,12 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import ROOT, cli_command
 
 from actor.env import make
 from actor.env.expert import expert_episode, separated
@@ -20,8 +20,6 @@ from actor.expert_gen import generate
 from common.config import Config, ExpertConfig
 from common.dataset import read_dataset, scan_dataset
 from common.geometry import projection, rotated_crop
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _valid_episode(task: str, action_space: str = "xyt", seed: int = 0, tries: int = 5):  # noqa: ANN202
@@ -96,7 +94,7 @@ def _cfg(task: str = "2s") -> Config:
 
 
 def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "common.cli", "expert", "--task", "2s", "--seed", "3", *args]
+    return cli_command("expert", "--task", "2s", "--seed", "3", *args)
 
 
 @pytest.fixture(scope="module")

@@ -11,10 +11,8 @@ checkpoint; ``--resume`` continues the step count and the weight versions.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -23,6 +21,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from conftest import free_port, start_cli
 
 from common.config import TransportConfig, load_config
 from common.dataset import read_dataset
@@ -35,22 +34,6 @@ from learner.checkpoint import read_header
 from learner.networks import arch_hash
 
 PRETRAIN_STEPS = 4
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _start(*args: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "common.cli", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )
 
 
 def _wait(
@@ -88,7 +71,7 @@ class Watcher:
 
 @pytest.fixture
 def setup(tmp_path):
-    port = _free_port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     (tmp_path / "cfg.yaml").write_text(
         f"""
@@ -100,10 +83,12 @@ viz: {{enabled: true, save: {tmp_path}/run.rrd}}
 """
     )
     expert = tmp_path / "expert.ds"
-    gen = _start("expert", "--task", "2s", "--transitions", "16", "--out", str(expert))
+    gen = start_cli("expert", "--task", "2s", "--transitions", "16", "--out", str(expert))
     assert gen.wait(timeout=120) == 0, gen.stderr.read()
     cfg_args = ["--config", str(tmp_path / "cfg.yaml")]
-    replay = _start("replay", *cfg_args, "--expert", str(expert), "--set", f'transport.listen=["{endpoint}"]')
+    replay = start_cli(
+        "replay", *cfg_args, "--expert", str(expert), "--set", f'transport.listen=["{endpoint}"]'
+    )
     session = open_session(TransportConfig(connect=[endpoint]))
     cfg = load_config(tmp_path / "cfg.yaml")
     procs = [replay]
@@ -151,7 +136,7 @@ def _publish_selfplay(session: zenoh.Session, keys: Keys, expert: Path, version:
 def test_learner_service_over_zenoh_with_the_replay(setup):
     cfg, session, keys, procs = setup["cfg"], setup["session"], setup["keys"], setup["procs"]
     watcher = Watcher(session, keys)
-    learner = _start("learner", *setup["learner_args"])
+    learner = start_cli("learner", *setup["learner_args"])
     procs.append(learner)
 
     alive = lambda: any(True for _ in session.liveliness().get(keys.alive("learner", 0), timeout=1.0))  # noqa: E731
@@ -203,7 +188,7 @@ def test_learner_service_over_zenoh_with_the_replay(setup):
         assert entity in printed.stdout
 
     # resume: the step count and the weight versions continue
-    resumed = _start("learner", *setup["learner_args"], "--resume", str(ckpt))
+    resumed = start_cli("learner", *setup["learner_args"], "--resume", str(ckpt))
     procs.append(resumed)
     _wait(
         "weights from the resumed learner",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from conftest import tiny_config
 
 from actor.policy import ActorPolicy, ArchitectureMismatch, epsilon_at
 from common.config import load_config
@@ -12,14 +13,7 @@ from common.transition import Observation
 from common.wire import WireError, encode_weights
 from learner.agent import Agent
 
-TINY = ["model.width=0.125", "learner.device=cpu"]
-
-
-@pytest.fixture(autouse=True)
-def _keep_torch_threads():
-    threads = torch.get_num_threads()
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("keep_torch_threads")
 
 
 def _obs(seed: int, holding: bool = False, channels: int = 1) -> Observation:
@@ -41,12 +35,12 @@ def _message(agent: Agent, version: int = 1) -> bytes:
 
 
 def test_policy_sets_one_torch_thread():
-    ActorPolicy(load_config(None, TINY))
+    ActorPolicy(tiny_config())
     assert torch.get_num_threads() == 1
 
 
 def test_apply_weights_then_act_equals_agent_greedy_chain():
-    cfg = load_config(None, TINY)
+    cfg = tiny_config()
     torch.manual_seed(1)
     agent = Agent(cfg)
     torch.manual_seed(2)
@@ -66,7 +60,7 @@ def test_apply_weights_then_act_equals_agent_greedy_chain():
 
 
 def test_6dof_chain_has_six_fields_and_matches_agent():
-    cfg = load_config(None, [*TINY, "env.action_space=6dof"])
+    cfg = tiny_config("env.action_space=6dof")
     agent = Agent(cfg)
     policy = ActorPolicy(cfg, threads=None)
     policy.apply(_message(agent))
@@ -78,7 +72,7 @@ def test_6dof_chain_has_six_fields_and_matches_agent():
 
 
 def test_refuses_weights_of_another_architecture():
-    cfg = load_config(None, TINY)
+    cfg = tiny_config()
     other = Agent(load_config(None, ["model.width=0.25", "learner.device=cpu"]))
     policy = ActorPolicy(cfg, threads=None)
     before = {k: v.clone() for k, v in policy.policy.nets.state_dict().items()}
@@ -93,7 +87,7 @@ def test_refuses_weights_of_another_architecture():
 
 
 def test_refuses_bad_checksum():
-    cfg = load_config(None, TINY)
+    cfg = tiny_config()
     agent = Agent(cfg)
     data = bytearray(_message(agent))
     # flip one byte deep inside the tensor data (msgpack framing sits at the front)
@@ -105,7 +99,7 @@ def test_refuses_bad_checksum():
 
 
 def test_older_or_equal_version_is_skipped():
-    cfg = load_config(None, TINY)
+    cfg = tiny_config()
     torch.manual_seed(0)
     new, old = Agent(cfg), Agent(cfg)
     policy = ActorPolicy(cfg, threads=None)
@@ -118,7 +112,7 @@ def test_older_or_equal_version_is_skipped():
 
 
 def test_epsilon_random_actions_are_seeded_and_marked():
-    cfg = load_config(None, TINY)
+    cfg = tiny_config()
     policy = ActorPolicy(cfg, threads=None)
     obs = _obs(7)
     a = policy.act(obs, epsilon=1.0, rng=np.random.default_rng(3))

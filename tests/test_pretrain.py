@@ -7,16 +7,14 @@ deconstruction expert; the first 150 episodes train, the last 50 are held out.
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import start_cli
 
 from common.config import load_config
 from common.dataset import DatasetWriter, read_dataset
@@ -36,17 +34,6 @@ RESUME_SET = [
 RESUME_STEPS = 8
 
 
-def asrse3(*args: str, **kwargs) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "common.cli", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-        **kwargs,
-    )
-
-
 def _overrides(values: list[str]) -> list[str]:
     return [arg for v in values for arg in ("--set", v)]
 
@@ -55,7 +42,7 @@ def _overrides(values: list[str]) -> list[str]:
 def expert(tmp_path_factory) -> dict:
     folder = tmp_path_factory.mktemp("expert")
     full = folder / "all.ds"
-    proc = asrse3(
+    proc = start_cli(
         "expert", "--task", "2s", "--transitions", str(TRAIN_ROWS + HELD_OUT_ROWS), "--seed", "0",
         "--out", str(full), "--json",
     )  # fmt: skip
@@ -87,10 +74,10 @@ def _assert_identical(a: dict, b: dict) -> None:
 def test_resume_after_sigterm_is_bit_for_bit(expert, tmp_path):
     common = ["pretrain", "--expert", str(expert["train"]), *_overrides(RESUME_SET), "--json"]
     straight = tmp_path / "straight.ckpt"
-    first = asrse3(*common, "--steps", str(RESUME_STEPS), "--out", str(straight))
+    first = start_cli(*common, "--steps", str(RESUME_STEPS), "--out", str(straight))
 
     split = tmp_path / "split.ckpt"
-    interrupted = asrse3(*common, "--steps", str(RESUME_STEPS), "--out", str(split))
+    interrupted = start_cli(*common, "--steps", str(RESUME_STEPS), "--out", str(split))
     deadline = time.monotonic() + 120
     while not split.exists():  # checkpoint_seconds=0: a checkpoint after every step
         assert interrupted.poll() is None and time.monotonic() < deadline, interrupted.stderr.read()
@@ -102,7 +89,7 @@ def test_resume_after_sigterm_is_bit_for_bit(expert, tmp_path):
     assert stopped["interrupted"] and 1 <= stopped["step"] < RESUME_STEPS
     assert _params(split)["step"] == stopped["step"]
 
-    resumed = asrse3(*common, "--steps", str(RESUME_STEPS), "--out", str(split), "--resume")
+    resumed = start_cli(*common, "--steps", str(RESUME_STEPS), "--out", str(split), "--resume")
     out, err = resumed.communicate(timeout=180)
     assert resumed.returncode == 0, err
     summary = json.loads(out.strip().splitlines()[-1])
@@ -118,7 +105,7 @@ def test_resume_refuses_another_architecture(expert, tmp_path):
     cfg = load_config(None, RESUME_SET)
     ckpt = tmp_path / "a.ckpt"
     pretrain(cfg, expert["train"], 1, ckpt, progress=False)
-    proc = asrse3(
+    proc = start_cli(
         "pretrain", "--expert", str(expert["train"]), *_overrides([*RESUME_SET, "model.width=0.125"]),
         "--steps", "2", "--out", str(ckpt), "--resume",
     )  # fmt: skip

@@ -8,7 +8,6 @@
 from __future__ import annotations
 
 import multiprocessing as mp
-import socket
 import subprocess
 import sys
 import time
@@ -17,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from conftest import free_port
 
 from common.config import TransportConfig, load_config
 from common.keys import Keys
@@ -35,12 +35,6 @@ from replay.segment_log import SegmentLog
 
 SPEC = WireSpec.from_config(load_config(None))
 EPISODE = 5
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def height(seq: int) -> float:

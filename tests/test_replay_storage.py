@@ -4,38 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import episode
 
 from common.config import load_config
-from common.transition import Observation, Transition, TransitionBatch
+from common.transition import Transition, TransitionBatch
 from common.wire import WireSpec
 from replay.ratelimit import RateLimiter
 from replay.storage import EXPERT, SELFPLAY, ReplayStorage, Table
 
 SPEC = WireSpec.from_config(load_config(None))
-
-
-def episode(rng: np.random.Generator, steps: int, expert: bool = False) -> list[Transition]:
-    """Transitions whose next_obs is the following step's obs, as an env produces them."""
-    obs = [
-        Observation(
-            rng.uniform(0, 0.2, SPEC.heightmap_shape).astype(np.float32),
-            rng.uniform(0, 0.2, SPEC.in_hand_shape).astype(np.float32),
-            bool(i % 2),
-        )
-        for i in range(steps + 1)
-    ]
-    return [
-        Transition(
-            obs[i],
-            np.array([i, i + 1, i % 8]),
-            float(i == steps - 1),
-            i == steps - 1,
-            obs[i + 1],
-            steps - i,
-            expert,
-        )
-        for i in range(steps)
-    ]
 
 
 def test_episode_stores_one_frame_per_step_and_reads_back():

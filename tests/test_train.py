@@ -14,8 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT
 
 
 def _role_args(run_dir: Path) -> dict[int, list[str]]:
