@@ -28,6 +28,7 @@ class RunConfig:
     name: str = "default"
     seed: int = 0
     out_dir: str = "runs"
+    success_window: int = 1000  # episodes in the moving average of the success curve (the paper's 1000)
 
 
 @dataclass
@@ -108,7 +109,7 @@ class AgentConfig:
 @dataclass
 class LearnerConfig:
     device: str = "auto"  # "auto", "cpu", "cuda"
-    precision: str = "auto"  # "auto" (bf16 autocast), "fp32", "bf16"
+    precision: str = "auto"  # "auto" (bf16 autocast on CPU, fp32 on CUDA), "fp32", "bf16"
     lr: float = 5e-5
     weight_decay: float = 1e-5
     grad_clamp: float = 1.0
@@ -128,7 +129,10 @@ class ReplayConfig:
     expert_fraction: float = 0.5
     min_size: int = 32
     samples_per_insert: float = 6.4
-    spi_error: float = 2.0  # allowed deviation from the target ratio, in samples per insert
+    # Allowed deviation from the target ratio, in samples per insert: the learner waits above spi + error,
+    # the actors (with limit_actors) are held below spi − error, so a whole run stays within the band.
+    spi_error: float = 0.5
+    limit_actors: bool = True  # two-sided limiter: hold actors back (``flow`` hold/go) when they run ahead
     expert_path: str = ""
     storage_dir: str = ""  # segment log folder; "" means <run dir>/replay
     segment_bytes: int = 64 * 1024 * 1024
@@ -280,6 +284,8 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("config key 'replay.expert_fraction' must lie in [0, 1]")
     if cfg.model.width <= 0:
         raise ConfigError("config key 'model.width' must be positive")
+    if cfg.run.success_window < 1:
+        raise ConfigError(f"config key 'run.success_window' = {cfg.run.success_window} must be >= 1")
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:

@@ -76,6 +76,11 @@ class Keys:
     def control(self) -> str:
         return f"{self.prefix}/control"
 
+    @property
+    def flow(self) -> str:
+        """The replay's flow-control state for the self-play actors (hold / go, ``common.flow``)."""
+        return f"{self.prefix}/flow"
+
     @staticmethod
     def last_chunk(key: str) -> str:
         """The sender id at the end of a key such as ``asrse3/run/transitions/<actor>``."""

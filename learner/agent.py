@@ -148,7 +148,7 @@ class Policy:
         self.cfg = cfg
         self.grid = grid_from_config(cfg.env)
         self.device = resolve_device(device or cfg.learner.device)
-        self.amp = resolve_precision(precision or cfg.learner.precision)
+        self.amp = resolve_precision(precision or cfg.learner.precision, self.device)
         self.arch = arch_hash(cfg)
         self.nets = build_networks(cfg).to(self.device)
         if self.device.type == "cpu":

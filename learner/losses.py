@@ -82,12 +82,11 @@ def adet_cross_entropy(
     return _expert_mean(per_sample, is_expert)
 
 
-def bc_cross_entropy(
-    q: torch.Tensor, expert_action: torch.Tensor, is_expert: torch.Tensor | None = None
-) -> torch.Tensor:
-    """Behaviour cloning (the BC baseline of Wang et al., CoRL 2020, appendix E): cross entropy of softmax(Q) against
-    the demonstrated action, averaged over all samples (``is_expert`` is ignored: BC trains on expert data)."""
-    return F.cross_entropy(q.float(), expert_action.long())
+def bc_cross_entropy(q: torch.Tensor, expert_action: torch.Tensor, is_expert: torch.Tensor) -> torch.Tensor:
+    """Behaviour cloning (the BC baseline of Wang et al., CoRL 2020, appendix E): cross entropy of softmax(Q)
+    against the demonstrated action, averaged over expert samples only (self-play rows in a mixed batch hold
+    the agent's own actions, which BC must not clone; a batch without expert rows contributes 0)."""
+    return _expert_mean(F.cross_entropy(q.float(), expert_action.long(), reduction="none"), is_expert)
 
 
 def huber_td(prediction: torch.Tensor, target: torch.Tensor, delta: float = 1.0) -> torch.Tensor:

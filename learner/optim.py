@@ -1,8 +1,9 @@
 """Device, precision and optimiser choices of docs/method.md §5 and docs/design.md §6.
 
 Adam per network with coupled L2 weight decay (torch's ``Adam(weight_decay=…)``) and element-wise gradient
-clamping. Precision ``auto`` means bf16 autocast on both CPU and CUDA (measured ~5× faster than fp32 on this
-CPU class); the Q outputs and every loss stay in fp32.
+clamping. Precision ``auto`` means bf16 autocast on CPU (measured ~3× faster than fp32 on this CPU class) and
+plain fp32 on CUDA, as the paper trained; ``bf16`` selects autocast on either. The Q outputs and every loss
+stay in fp32.
 """
 
 from __future__ import annotations
@@ -24,11 +25,12 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
-def resolve_precision(precision: str) -> torch.dtype | None:
-    """The autocast dtype: bf16 for ``auto``/``bf16``, None (plain fp32) for ``fp32``."""
-    if precision in ("auto", "bf16"):
+def resolve_precision(precision: str, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype on ``device``: bf16 for ``bf16`` and for ``auto`` on CPU, None (plain fp32) for
+    ``fp32`` and for ``auto`` on CUDA."""
+    if precision == "bf16" or (precision == "auto" and device.type == "cpu"):
         return torch.bfloat16
-    if precision == "fp32":
+    if precision in ("fp32", "auto"):
         return None
     raise ValueError(f"learner.precision must be auto, fp32 or bf16, got {precision!r}")
 

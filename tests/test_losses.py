@@ -97,11 +97,18 @@ def test_adet_cross_entropy():
     assert adet_cross_entropy(q, t([0, 0], torch.int64), t([False, False], torch.bool)).item() == 0.0
 
 
-def test_bc_cross_entropy_uses_all_samples():
-    q = t([[0.0, 0.0], [0.0, 0.0]])
-    assert bc_cross_entropy(q, t([0, 1], torch.int64), t([False, False], torch.bool)).item() == pytest.approx(
-        math.log(2), abs=1e-6
-    )
+def test_bc_cross_entropy_ignores_selfplay_rows():
+    """BC clones demonstrations only: self-play rows (the agent's own actions) neither add to the loss nor
+    get a gradient, and a batch without expert rows contributes 0."""
+    q = t([[0.0, 0.0], [3.0, -3.0], [-5.0, 5.0]]).requires_grad_(True)
+    action, expert = t([0, 1, 0], torch.int64), t([True, False, False], torch.bool)
+    loss = bc_cross_entropy(q, action, expert)
+    assert loss.item() == pytest.approx(math.log(2), abs=1e-6)  # the expert row alone: uniform over 2
+    loss.backward()
+    assert q.grad[1:].abs().sum().item() == 0.0 and q.grad[0].abs().sum().item() > 0
+    other = bc_cross_entropy(q.detach(), t([0, 0, 1], torch.int64), expert)  # self-play actions changed
+    assert other.item() == pytest.approx(loss.item())
+    assert bc_cross_entropy(q.detach(), action, t([False, False, False], torch.bool)).item() == 0.0
 
 
 def test_huber_td():

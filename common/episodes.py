@@ -1,0 +1,169 @@
+"""Durable per-episode records of a run's self-play, and the paper's success curve computed from them.
+
+The paper reports success as the moving average over the last 1000 self-play episodes against episodes
+(docs/method.md §5); stats messages are lossy (DROP), so the curve comes from these records instead. Each
+finished self-play episode is one CSV row of ``FIELDS`` in ``<run dir>/episodes.csv``; rows are appended
+(never rewritten) when a run is continued, and a row whose (actor, incarnation, episode) is already in the
+file is skipped, so replays of the same episode (resends, a crash between write and acknowledgement) never
+count twice. A torn last line (a crash mid-write) is cut when the file is opened.
+
+    log = EpisodeLog(path)                 # reads the keys already there, cuts a torn tail
+    log.append([record, ...]); log.sync()  # before the replay acknowledges the episode's last transition
+    rows = read_episodes(path)             # columns as numpy arrays, in file order
+    curve = success_curve(rows["success"], window=1000)
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from dataclasses import astuple, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One finished self-play episode (``invalid_reason`` is "" for a success)."""
+
+    actor: str
+    incarnation: int
+    episode: int
+    policy_version: int
+    learner_step: int
+    reward: float
+    length: int
+    success: bool
+    invalid_reason: str
+    time: float  # unix seconds when the replay stored the episode's last transition
+
+    @property
+    def key(self) -> tuple[str, int, int]:
+        return (self.actor, self.incarnation, self.episode)
+
+
+FIELDS = tuple(f.name for f in fields(EpisodeRecord))
+_INTS = ("incarnation", "episode", "policy_version", "learner_step", "length")
+
+
+def _row(rec: EpisodeRecord) -> list[str]:
+    values = list(astuple(rec))
+    values[FIELDS.index("success")] = int(rec.success)
+    values[FIELDS.index("time")] = f"{rec.time:.3f}"
+    return [str(v) for v in values]
+
+
+class EpisodeLog:
+    """Append-only episode records with duplicate keys skipped (one writer: the replay)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.keys: set[tuple[str, int, int]] = set()
+        if self.path.is_file() and self.path.stat().st_size:
+            self._cut_torn_tail()
+            rows = read_episodes(self.path)
+            self.keys = set(
+                zip(
+                    rows["actor"].tolist(),
+                    rows["incarnation"].tolist(),
+                    rows["episode"].tolist(),
+                    strict=True,
+                )
+            )
+        new = not self.path.is_file() or self.path.stat().st_size == 0
+        self._file = open(self.path, "a", newline="")  # noqa: SIM115 - held open for the log's lifetime
+        self._writer = csv.writer(self._file)
+        if new:
+            self._writer.writerow(FIELDS)
+            self.sync()
+
+    def _cut_torn_tail(self) -> None:
+        data = self.path.read_bytes()
+        if not data.endswith(b"\n"):
+            with open(self.path, "r+b") as f:
+                f.truncate(data.rfind(b"\n") + 1)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def append(self, records: list[EpisodeRecord]) -> int:
+        """Write the records not yet in the file; returns how many were written (call ``sync`` after)."""
+        written = 0
+        for rec in records:
+            if rec.key in self.keys:
+                continue
+            self._writer.writerow(_row(rec))
+            self.keys.add(rec.key)
+            written += 1
+        return written
+
+    def sync(self) -> None:
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        self.sync()
+        self._file.close()
+
+
+def read_episodes(path: str | Path) -> dict[str, np.ndarray]:
+    """The records of ``path`` as columns (``FIELDS``), in file order; a torn last line is ignored.
+
+    Raises ValueError naming the file and line when the header or a value is not what ``EpisodeLog``
+    writes."""
+    text = Path(path).read_text()
+    if text and not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+    reader = csv.reader(io.StringIO(text))
+    header = next(reader, None)
+    if header is None:
+        return {name: np.array([]) for name in FIELDS}
+    if tuple(header) != FIELDS:
+        raise ValueError(f"episode records '{path}': header {header} is not {list(FIELDS)}")
+    rows = list(reader)
+    for i, row in enumerate(rows):
+        if len(row) != len(FIELDS):
+            raise ValueError(
+                f"episode records '{path}' line {i + 2}: {len(row)} values, expected {len(FIELDS)}"
+            )
+    cols = list(zip(*rows, strict=True)) if rows else [()] * len(FIELDS)
+    out: dict[str, np.ndarray] = {}
+    try:
+        for name, col in zip(FIELDS, cols, strict=True):
+            if name in _INTS:
+                out[name] = np.array(col, dtype=np.int64)
+            elif name in ("reward", "time"):
+                out[name] = np.array(col, dtype=np.float64)
+            elif name == "success":
+                out[name] = np.array(col, dtype=np.int64).astype(bool)
+            else:
+                out[name] = np.array(col, dtype=str)
+    except ValueError as exc:
+        raise ValueError(f"episode records '{path}': column '{name}': {exc}") from exc
+    return out
+
+
+def moving_average(values: np.ndarray, window: int) -> np.ndarray:
+    """Trailing mean over the last ``window`` values at each index (fewer at the start)."""
+    if window < 1:
+        raise ValueError(f"the moving-average window must be >= 1, got {window}")
+    x = np.asarray(values, dtype=np.float64)
+    c = np.concatenate([[0.0], np.cumsum(x)])
+    idx = np.arange(1, len(x) + 1)
+    lo = np.maximum(idx - window, 0)
+    return (c[idx] - c[lo]) / (idx - lo)
+
+
+def success_curve(success: np.ndarray, window: int = 1000, points: int = 500) -> list[dict[str, float]]:
+    """The paper's curve: success averaged over the last ``window`` self-play episodes, against episodes.
+
+    At most ``points`` evenly spaced points (the last episode always included), each
+    ``{"episodes": n, "success_rate": mean of episodes max(0, n − window) .. n}``."""
+    avg = moving_average(success, window)
+    if len(avg) == 0:
+        return []
+    at = np.unique(np.linspace(1, len(avg), num=min(points, len(avg))).round().astype(np.int64))
+    return [{"episodes": int(n), "success_rate": round(float(avg[n - 1]), 4)} for n in at]
