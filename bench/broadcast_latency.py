@@ -14,23 +14,13 @@ memory vs plain TCP, the baseline), and writes bench/out/broadcast_latency.json.
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
-import platform
-import socket
 import time
-from importlib import metadata
-from pathlib import Path
 
 import numpy as np
+from report import print_machine, write_json
 
-OUT = Path(__file__).resolve().parent / "out"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from common.supervisor import free_port
 
 
 def _transport(shm: bool, listen: str = "", connect: str = ""):  # noqa: ANN202 - TransportConfig
@@ -86,7 +76,7 @@ def bench(size: str, shm: bool, repeats: int, interval: float) -> dict:
     learner = Policy(cfg, device="cpu")
     tensors = learner.weights()
     params = int(sum(t.size for t in tensors.values()))
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     session = open_session(_transport(shm, listen=endpoint))
     ctx = mp.get_context("spawn")
     ready, out = ctx.Event(), ctx.Queue()
@@ -136,8 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--interval", type=float, default=0.0, help="seconds between versions (default: auto)")
     args = ap.parse_args(argv)
-    import torch
-
+    info = print_machine()
     rows = []
     for size in args.sizes:
         for transport in args.transports:
@@ -153,17 +142,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"p99 {r['publish_to_applied']['p99_ms']:7.1f} ms",
                 flush=True,
             )
-    machine = {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpus": mp.cpu_count(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "zenoh": metadata.version("eclipse-zenoh"),
-    }
-    OUT.mkdir(exist_ok=True)
-    (OUT / "broadcast_latency.json").write_text(json.dumps({"machine": machine, "rows": rows}, indent=1))
-    print(f"machine: {machine}")
+    write_json("broadcast_latency.json", {"rows": rows}, info)
     return 0
 
 

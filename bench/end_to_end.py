@@ -17,10 +17,9 @@ import sys
 import time
 from pathlib import Path
 
-import torch
+from report import OUT, print_machine, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
-OUT = ROOT / "bench" / "out"
 
 
 def expert_dataset(config: str, transitions: int) -> Path:
@@ -115,8 +114,7 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
-    print(f"machine: {platform.node()} {platform.machine()} cores={__import__('os').cpu_count()} "
-          f"python {platform.python_version()} torch {torch.__version__}")  # fmt: skip
+    info = print_machine()
     expert = expert_dataset(args.config, args.transitions)
     extra = [x for kv in args.set for x in ("--set", kv)]
     results = [run(args.config, expert, n, args.minutes, extra) for n in args.actors]
@@ -130,8 +128,8 @@ def main() -> None:
     print("\nsuccess over wall time (largest run)\n  minute  episodes  success(last 100)")
     for minute, eps, rate in rows:
         print(f"  {minute:>6}  {eps:>8}  {rate:>17.3f}")
-    (OUT / "end_to_end.json").write_text(json.dumps({"results": results, "table": rows}, indent=1))
-    print(f"\nwrote {OUT / 'end_to_end.json'} and {OUT / 'end_to_end_curve.png'}")
+    write_json("end_to_end.json", {"results": results, "table": rows}, info)
+    print(f"wrote {OUT / 'end_to_end_curve.png'}")
 
 
 if __name__ == "__main__":

@@ -14,13 +14,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import platform
 import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from report import OUT, print_machine, write_json
 
 from actor.expert_gen import run_episode
 from common.config import EnvConfig, ExpertConfig
@@ -72,11 +71,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--action-space", choices=("xyt", "6dof"), default="xyt")
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default="bench/out")
+    ap.add_argument("--out", default=str(OUT))
     ap.add_argument("--env", nargs="*", default=[], metavar="FIELD=VALUE", help="EnvConfig overrides")
     args = ap.parse_args(argv)
     overrides = parse_overrides(args.env)
     rows = []
+    info = print_machine()
     print(
         f"{'task':<10}{'steps/s':>9}{'step-only':>10}{'valid':>8}{'sim/pick':>10}{'sim/place':>10}"
         "  physics/render/python"
@@ -92,17 +92,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{row['sim_steps_per_pick']:>10.0f}{row['sim_steps_per_place']:>10.0f}  {split}"
             + (f"  invalid: {row['invalid_reasons']}" if row["invalid_reasons"] else "")
         )
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"env_throughput_{args.action_space}.json"
-    meta = {
-        "machine": platform.node(),
-        "processor": platform.processor(),
-        "episodes": args.episodes,
-        "env_overrides": overrides,
-    }
-    path.write_text(json.dumps({"meta": meta, "results": rows}, indent=2))
-    print(f"wrote {path}")
+    meta = {"episodes": args.episodes, "env_overrides": overrides}
+    write_json(
+        Path(args.out) / f"env_throughput_{args.action_space}.json", {"meta": meta, "results": rows}, info
+    )
     return 0
 
 

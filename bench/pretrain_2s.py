@@ -17,33 +17,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import torch
+from report import OUT, print_machine, write_json
 
-from common.config import load_config
+from common.config import Config, load_config
 from common.dataset import scan_dataset
 from learner.checkpoint import read_header
 from learner.pretrain import pretrain
-
-OUT = Path(__file__).resolve().parent / "out"
-
-
-def machine() -> dict:
-    return {
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpus": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-    }
 
 
 def ensure_expert(path: Path, transitions: int, seed: int) -> Path:
@@ -84,6 +69,35 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def train_to(
+    cfg: Config, expert: Path, milestone: int, work: Path, wall: float, args: argparse.Namespace
+) -> dict | None:
+    """Pretrain ``work/live.ckpt`` on to ``milestone`` steps, keep a copy and evaluate it greedily: the table
+    row, or None when pretraining was interrupted."""
+    from actor.evaluate import evaluate
+
+    live = work / "live.ckpt"
+    resume = live.exists() and read_header(live).counters["step"] <= milestone
+    start = time.monotonic()
+    summary = pretrain(cfg, expert, milestone, live, resume=resume)
+    wall += time.monotonic() - start
+    if summary["interrupted"]:
+        return None
+    ckpt = work / f"step_{milestone}.ckpt"
+    shutil.copyfile(live, ckpt)
+    ev = evaluate(cfg, ckpt, task="2s", episodes=args.episodes, workers=args.workers, seed=args.seed)
+    return {
+        "step": milestone,
+        "wall_s": wall,
+        "steps_per_s": summary["steps_per_s"],
+        "success_rate": ev["success_rate"],
+        "ci95": ev["ci95"],
+        "mean_length": ev["mean_length"],
+        "failures": ev["failures"],
+        "eval_seconds": ev["seconds"],
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--expert", type=Path, help="existing 2s expert dataset (default: generate one)")
@@ -95,13 +109,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     args = ap.parse_args(argv)
 
-    OUT.mkdir(parents=True, exist_ok=True)
+    info = print_machine()
     cfg = load_config(None, ["env.task=2s", "model.size=compact", f"run.seed={args.seed}", *args.set])
     expert = args.expert or ensure_expert(
         OUT / f"expert_2s_{args.transitions}.ds", args.transitions, args.seed
     )
-    from actor.evaluate import evaluate
-
     work = OUT / "pretrain_2s"
     work.mkdir(exist_ok=True)
     live = work / "live.ckpt"
@@ -114,34 +126,18 @@ def main(argv: list[str] | None = None) -> int:
     for milestone in sorted(args.milestones):
         if any(r["step"] == milestone for r in rows):
             continue
-        resume = live.exists() and read_header(live).counters["step"] <= milestone
-        start = time.monotonic()
-        summary = pretrain(cfg, expert, milestone, live, resume=resume)
-        wall += time.monotonic() - start
-        if summary["interrupted"]:
+        row = train_to(cfg, expert, milestone, work, wall, args)
+        if row is None:
             print("interrupted; rerun to continue", file=sys.stderr)
             return 130
-        ckpt = work / f"step_{milestone}.ckpt"
-        shutil.copyfile(live, ckpt)
-        ev = evaluate(cfg, ckpt, task="2s", episodes=args.episodes, workers=args.workers, seed=args.seed)
-        row = {
-            "step": milestone,
-            "wall_s": wall,
-            "steps_per_s": summary["steps_per_s"],
-            "success_rate": ev["success_rate"],
-            "ci95": ev["ci95"],
-            "mean_length": ev["mean_length"],
-            "failures": ev["failures"],
-            "eval_seconds": ev["seconds"],
-        }
         rows.append(row)
+        wall = row["wall_s"]
         print(
             f"step {milestone}: success {row['success_rate']:.2f} [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}] "
-            f"after {wall / 60:.1f} min of training ({summary['steps_per_s']:.2f} steps/s)",
+            f"after {wall / 60:.1f} min of training ({row['steps_per_s']:.2f} steps/s)",
             flush=True,
         )
         report = {
-            "machine": machine(),
             "config": {
                 "model": cfg.to_dict()["model"],
                 "learner": cfg.to_dict()["learner"],
@@ -151,11 +147,16 @@ def main(argv: list[str] | None = None) -> int:
             "episodes": args.episodes,
             "rows": rows,
         }
-        result_path.write_text(json.dumps(report, indent=2))
+        write_json(result_path, report, info)
         title = f"2s pretraining, compact width {cfg.model.width}, lr {cfg.learner.lr}, batch {cfg.learner.batch_size}"
         plot(rows, OUT / "pretrain_2s.png", title)
 
-    print(f"\nmachine: {json.dumps(machine())}")
+    print_table(rows)
+    return 0
+
+
+def print_table(rows: list[dict]) -> None:
+    """The rows as the Markdown table the README quotes."""
     print("| steps | wall (min) | steps/s | greedy success (95 % CI) | mean length |")
     print("|---:|---:|---:|---|---:|")
     for r in rows:
@@ -163,7 +164,6 @@ def main(argv: list[str] | None = None) -> int:
             f"| {r['step']} | {r['wall_s'] / 60:.1f} | {r['steps_per_s']:.2f} | "
             f"{r['success_rate']:.2f} ({r['ci95'][0]:.2f}–{r['ci95'][1]:.2f}) | {r['mean_length']:.2f} |"
         )
-    return 0
 
 
 if __name__ == "__main__":

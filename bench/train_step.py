@@ -14,13 +14,12 @@ Timings taken on a shared machine are noisy; compare ratios from one run.
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from report import OUT, print_machine, write_json
 from torch.utils.flop_counter import FlopCounterMode
 
 from common.actions import grid_from_config
@@ -108,26 +107,8 @@ def bench_one(overrides: list[str], batch_size: int, warmup: int, steps: int) ->
     }
 
 
-def machine() -> dict:
-    info = {
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "cpu": platform.processor() or platform.machine(),
-        "threads": torch.get_num_threads(),
-    }
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                info["cpu"] = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    if torch.cuda.is_available():
-        info["gpu"] = torch.cuda.get_device_name()
-    return info
-
-
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The command line with the defaults that depend on the device filled in and every list checked."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument(
         "--device", choices=("cpu", "cuda"), default="cuda" if torch.cuda.is_available() else "cpu"
@@ -144,63 +125,53 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=int, default=0, help="default 3 on CUDA, 1 on CPU")
     p.add_argument("--steps", type=int, default=0, help="timed steps (default 10 on CUDA, 2 on CPU)")
     p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
-    p.add_argument("--out", default="bench/out")
+    p.add_argument("--out", default=str(OUT))
     args = p.parse_args(argv)
-
     cuda = args.device == "cuda"
     if cuda and not torch.cuda.is_available():
         p.error("--device cuda: no CUDA device here")
-    if args.threads:
-        torch.set_num_threads(args.threads)
     quick = not cuda and not args.all
-    algos = args.algos.split(",") if args.algos else (("sdqfd", "dqn", "bc") if quick else ALGOS)
-    reprs = args.reprs.split(",") if args.reprs else (("asrse3-xyt", "fcn-xyt") if quick else REPRS)
-    sizes = args.sizes.split(",") if args.sizes else (("compact",) if quick else SIZES)
-    precisions = args.precisions.split(",")
-    width = args.width or (1.0 if cuda else 0.125)
-    warmup = args.warmup or (3 if cuda else 1)
-    steps = args.steps or (10 if cuda else 2)
+    args.algos = args.algos.split(",") if args.algos else (("sdqfd", "dqn", "bc") if quick else ALGOS)
+    args.reprs = args.reprs.split(",") if args.reprs else (("asrse3-xyt", "fcn-xyt") if quick else REPRS)
+    args.sizes = args.sizes.split(",") if args.sizes else (("compact",) if quick else SIZES)
+    args.precisions = args.precisions.split(",")
+    args.width = args.width or (1.0 if cuda else 0.125)
+    args.warmup = args.warmup or (3 if cuda else 1)
+    args.steps = args.steps or (10 if cuda else 2)
     for name, values, allowed in (
-        ("--algos", algos, ALGOS),
-        ("--reprs", reprs, REPRS),
-        ("--sizes", sizes, SIZES),
-        ("--precisions", precisions, ("fp32", "bf16")),
+        ("--algos", args.algos, ALGOS),
+        ("--reprs", args.reprs, REPRS),
+        ("--sizes", args.sizes, SIZES),
+        ("--precisions", args.precisions, ("fp32", "bf16")),
     ):
         bad = [v for v in values if v not in allowed]
         if bad:
             p.error(f"{name}: unknown {bad}, choose from {allowed}")
+    return args
 
-    info = machine()
-    peaks = {}
-    n = 4096 if cuda else 1024
-    for prec in precisions:
-        dtype = torch.bfloat16 if prec == "bf16" else torch.float32
-        peaks[prec] = matmul_peak(torch.device(args.device), dtype, n)
-    print(f"# {info}")
-    print("# matmul peak " + ", ".join(f"{k} {v / 1e12:.2f} TFLOP/s" for k, v in peaks.items()))
-    print(f"# batch {args.batch}, width {width}, warmup {warmup}, timed steps {steps} (median)")
-    header = f"{'repr':<12} {'size':<8} {'algo':<6} {'prec':<5} {'s/step':>9} {'GFLOP':>9} {'TFLOP/s':>8} {'%peak':>6}"
-    print(header)
+
+def bench_grid(args: argparse.Namespace, peaks: dict[str, float]) -> list[dict]:
+    """One timed row per precision × size × algorithm × representation, printed as it finishes."""
     rows = []
-    for prec in precisions:
-        for size in sizes:
-            for algo in algos:
-                for rep in reprs:
+    for prec in args.precisions:
+        for size in args.sizes:
+            for algo in args.algos:
+                for rep in args.reprs:
                     arch, space = rep.split("-")
-                    if arch == "fcn" and size != sizes[0]:
+                    if arch == "fcn" and size != args.sizes[0]:
                         continue  # the FCN has no q2..q5 heads: its size setting changes nothing
                     overrides = [
                         f"model.architecture={arch}",
                         f"env.action_space={space}",
                         f"model.size={size}",
-                        f"model.width={width}",
+                        f"model.width={args.width}",
                         f"agent.algorithm={algo}",
                         f"learner.device={args.device}",
                         f"learner.precision={prec}",
                         f"learner.batch_size={args.batch}",
                     ]
-                    r = bench_one(overrides, args.batch, warmup, steps)
-                    r.update(repr=rep, size=size, algo=algo, precision=prec, width=width)
+                    r = bench_one(overrides, args.batch, args.warmup, args.steps)
+                    r.update(repr=rep, size=size, algo=algo, precision=prec, width=args.width)
                     r["fraction_of_peak"] = r["achieved_flops"] / peaks[prec]
                     rows.append(r)
                     print(
@@ -209,31 +180,46 @@ def main(argv: list[str] | None = None) -> int:
                         f"{100 * r['fraction_of_peak']:>5.1f}%",
                         flush=True,
                     )
-    ratios = []
+    return rows
+
+
+def fcn_ratios(rows: list[dict], fcn_size: str) -> list[dict]:
+    """FCN over ASRSE3 (x-y-θ) seconds per step for each algorithm, size and precision measured both ways."""
     by_key = {(r["repr"], r["size"], r["algo"], r["precision"]): r for r in rows}
+    ratios = []
     for (rep, size, algo, prec), r in by_key.items():
-        if rep != "asrse3-xyt":
-            continue
-        fcn = by_key.get(("fcn-xyt", sizes[0], algo, prec))
-        if fcn is not None:
+        fcn = by_key.get(("fcn-xyt", fcn_size, algo, prec))
+        if rep == "asrse3-xyt" and fcn is not None:
             ratio = fcn["seconds_per_step"] / r["seconds_per_step"]
             ratios.append({"algo": algo, "size": size, "precision": prec, "fcn_over_asrse3": ratio})
+    return ratios
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    info = print_machine()
+    n = 4096 if args.device == "cuda" else 1024
+    peaks = {}
+    for prec in args.precisions:
+        dtype = torch.bfloat16 if prec == "bf16" else torch.float32
+        peaks[prec] = matmul_peak(torch.device(args.device), dtype, n)
+    print("# matmul peak " + ", ".join(f"{k} {v / 1e12:.2f} TFLOP/s" for k, v in peaks.items()))
+    print(
+        f"# batch {args.batch}, width {args.width}, warmup {args.warmup}, timed steps {args.steps} (median)"
+    )
+    print(
+        f"{'repr':<12} {'size':<8} {'algo':<6} {'prec':<5} {'s/step':>9} {'GFLOP':>9} {'TFLOP/s':>8} {'%peak':>6}"
+    )
+    rows = bench_grid(args, peaks)
+    ratios = fcn_ratios(rows, args.sizes[0])
     if ratios:
         print("# FCN / ASRSE3 (x-y-θ) seconds per step; paper Table 1b: SDQfD 6.3, DQN 2.4, BC 6.9")
         for q in ratios:
             print(f"  {q['algo']:<6} {q['size']:<8} {q['precision']:<5} {q['fcn_over_asrse3']:.2f}")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"train_step-{args.device}-{time.strftime('%Y%m%d-%H%M%S')}.json"
-    payload = {
-        "machine": info,
-        "matmul_peak_flops": peaks,
-        "batch": args.batch,
-        "rows": rows,
-        "ratios": ratios,
-    }
-    path.write_text(json.dumps(payload, indent=2))
-    print(f"# wrote {path}")
+    path = Path(args.out) / f"train_step-{args.device}-{time.strftime('%Y%m%d-%H%M%S')}.json"
+    write_json(path, {"matmul_peak_flops": peaks, "batch": args.batch, "rows": rows, "ratios": ratios}, info)
     return 0
 
 

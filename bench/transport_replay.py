@@ -17,11 +17,7 @@ Prints a table and writes JSON to bench/out/transport_replay.json (machine, vers
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
-import os
-import platform
-import socket
 import subprocess
 import sys
 import tempfile
@@ -31,10 +27,12 @@ from pathlib import Path
 import numpy as np
 import yaml
 import zenoh
+from report import OUT, print_machine, write_json
 
 from common.config import TransportConfig, load_config
 from common.keys import Keys
 from common.outbox import TransitionSender
+from common.supervisor import free_port
 from common.transition import Observation, Transition
 from common.transport import QueueSubscriber, open_session, request_batch
 from common.wire import BatchMessage, WireSpec, decode_stats, encode_transition
@@ -42,12 +40,6 @@ from replay.storage import ReplayStorage
 
 SPEC = WireSpec.from_config(load_config(None))
 EPISODE = 5
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def rss_bytes() -> int:
@@ -101,10 +93,8 @@ def replay_stats(sub: QueueSubscriber, timeout: float = 5.0) -> dict:
     return decode_stats(item[1]).data
 
 
-def bench_ingest(counts: list[int], seconds: float) -> list[dict]:
-    port = free_port()
-    run = f"bench{port}"
-    keys = Keys(run)
+def start_replay(port: int, run: str) -> subprocess.Popen:
+    """``asrse3 replay`` listening on ``port`` in a temporary folder, rate limiter out of the way."""
     tmp = Path(tempfile.mkdtemp(prefix="asrse3-bench-"))
     cfg = {
         "run": {"name": run},
@@ -113,58 +103,70 @@ def bench_ingest(counts: list[int], seconds: float) -> list[dict]:
     }
     (tmp / "run.yaml").write_text(yaml.safe_dump(cfg))
     log = (tmp / "replay.log").open("w")
-    proc = subprocess.Popen(
+    return subprocess.Popen(
         [sys.executable, "-m", "common.cli", "replay", "--config", str(tmp / "run.yaml")],
         stdout=log,
         stderr=log,
     )
+
+
+def ingest_row(
+    session: zenoh.Session, stats_sub: QueueSubscriber, port: int, run: str, n: int, seconds: float
+) -> dict:
+    """``n`` publisher processes flat out for ``seconds`` while this process samples batches of 32."""
+    keys = Keys(run)
+    ctx = mp.get_context("spawn")
+    out, go, stop = ctx.Queue(), ctx.Event(), ctx.Event()
+    procs = [ctx.Process(target=publisher, args=(port, run, i, go, stop, out)) for i in range(n)]
+    for p in procs:
+        p.start()
+    for _ in procs:
+        out.get(timeout=300)  # every publisher connected and ready
+    go.set()
+    time.sleep(0.5)  # past the start-up transient
+    before = replay_stats(stats_sub)["inserted"]["selfplay"]
+    t0 = time.monotonic()
+    latencies = []
+    while time.monotonic() < t0 + seconds:
+        q0 = time.perf_counter()
+        reply = request_batch(session, keys, SPEC, 32, "selfplay", timeout=5.0)
+        if isinstance(reply, BatchMessage):
+            latencies.append(time.perf_counter() - q0)
+        else:
+            time.sleep(0.01)
+    after = replay_stats(stats_sub)["inserted"]["selfplay"]
+    dt = time.monotonic() - t0
+    stop.set()
+    results = [out.get(timeout=120) for _ in procs]
+    for p in procs:
+        p.join(timeout=30)
+    lat = np.asarray(latencies) * 1e3
+    return {
+        "publishers": n,
+        "ingested_per_s": (after - before) / dt,
+        "sent": sum(r[1] for r in results),
+        "unacked_after_flush": sum(r[2] for r in results),
+        "sample_batches": len(latencies),
+        "sample_ms_p50": float(np.percentile(lat, 50)) if len(lat) else None,
+        "sample_ms_p95": float(np.percentile(lat, 95)) if len(lat) else None,
+    }
+
+
+def bench_ingest(counts: list[int], seconds: float) -> list[dict]:
+    port = free_port()
+    run = f"bench{port}"
+    proc = start_replay(port, run)
     session = open_session(TransportConfig(connect=[f"tcp/127.0.0.1:{port}"]))
-    stats_sub = QueueSubscriber(session, keys.stats("replay", 0))
+    stats_sub = QueueSubscriber(session, Keys(run).stats("replay", 0))
     rows = []
     try:
         replay_stats(stats_sub, timeout=30.0)
-        ctx = mp.get_context("spawn")
         for n in counts:
-            out, go, stop = ctx.Queue(), ctx.Event(), ctx.Event()
-            procs = [ctx.Process(target=publisher, args=(port, run, i, go, stop, out)) for i in range(n)]
-            for p in procs:
-                p.start()
-            for _ in procs:
-                out.get(timeout=300)  # every publisher connected and ready
-            go.set()
-            time.sleep(0.5)  # past the start-up transient
-            before = replay_stats(stats_sub)["inserted"]["selfplay"]
-            t0 = time.monotonic()
-            latencies = []
-            while time.monotonic() < t0 + seconds:
-                q0 = time.perf_counter()
-                reply = request_batch(session, keys, SPEC, 32, "selfplay", timeout=5.0)
-                if isinstance(reply, BatchMessage):
-                    latencies.append(time.perf_counter() - q0)
-                else:
-                    time.sleep(0.01)
-            after = replay_stats(stats_sub)["inserted"]["selfplay"]
-            dt = time.monotonic() - t0
-            stop.set()
-            results = [out.get(timeout=120) for _ in procs]
-            for p in procs:
-                p.join(timeout=30)
-            lat = np.asarray(latencies) * 1e3
-            rows.append(
-                {
-                    "publishers": n,
-                    "ingested_per_s": (after - before) / dt,
-                    "sent": sum(r[1] for r in results),
-                    "unacked_after_flush": sum(r[2] for r in results),
-                    "sample_batches": len(latencies),
-                    "sample_ms_p50": float(np.percentile(lat, 50)) if len(lat) else None,
-                    "sample_ms_p95": float(np.percentile(lat, 95)) if len(lat) else None,
-                }
-            )
+            rows.append(ingest_row(session, stats_sub, port, run, n, seconds))
             print(
                 f"publishers {n:2d}: {rows[-1]['ingested_per_s']:8.0f} transitions/s ingested, "
                 f"sample(32) p50 {rows[-1]['sample_ms_p50'] or float('nan'):.2f} ms "
-                f"p95 {rows[-1]['sample_ms_p95'] or float('nan'):.2f} ms ({len(latencies)} batches)",
+                f"p95 {rows[-1]['sample_ms_p95'] or float('nan'):.2f} ms ({rows[-1]['sample_batches']} batches)",
                 flush=True,
             )
     finally:
@@ -238,24 +240,13 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--publishers", type=int, nargs="+", default=[1, 2, 4, 8, 16])
     parser.add_argument("--rss-transitions", type=int, default=150_000)
-    parser.add_argument("--out", default="bench/out/transport_replay.json")
+    parser.add_argument("--out", default=str(OUT / "transport_replay.json"))
     args = parser.parse_args()
-    machine = {
-        "host": platform.node(),
-        "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "zenoh": getattr(zenoh, "__version__", "1.10"),
-        "load_avg_at_start": os.getloadavg(),
-    }
-    print(f"machine: {machine}")
-    result = {"machine": machine, "wire": wire_sizes()}
+    info = print_machine()
+    result = {"wire": wire_sizes()}
     result["ingest"] = bench_ingest(args.publishers, args.seconds)
     result["rss"] = bench_rss(args.rss_transitions)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2))
-    print(f"wrote {out}")
+    write_json(args.out, result, info)
 
 
 if __name__ == "__main__":

@@ -13,17 +13,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import platform
 import tempfile
 import time
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 import torch
-
-OUT = Path(__file__).resolve().parent / "out"
+from report import print_machine, write_json
 
 
 def run_mode(cfg, steps: int, every: int, rrd: Path | None, seed: int) -> dict:  # noqa: ANN001
@@ -37,7 +33,7 @@ def run_mode(cfg, steps: int, every: int, rrd: Path | None, seed: int) -> dict: 
     viz = Viz(viz_cfg, cfg.run.name, "actor", 0)
     torch.manual_seed(seed)  # the same weights, hence the same episodes, in every mode
     policy = ActorPolicy(cfg)
-    policy.load_state(policy.policy.weights(), version=1)
+    policy.load_state(policy.chain.weights(), version=1)
     env = make(cfg.env.task, cfg.env.action_space, seed=seed, config=cfg.env)
     times = np.zeros((steps, 3))
     obs, done, episodes = env.reset(), False, 0
@@ -100,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
             "run.name=bench-viz",
         ],
     )
+    info = print_machine()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         modes = [(1, None)] + [(n, Path(tmp) / f"every{n}.rrd") for n in args.every]
@@ -114,19 +111,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"rrd {r['rrd_mb']:.1f} MB",
                 flush=True,
             )
-    machine = {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "torch_threads": torch.get_num_threads(),
-        "rerun": metadata.version("rerun-sdk"),
-        "task": args.task,
-        "model": f"{args.size} width {args.width}",
-    }
-    OUT.mkdir(exist_ok=True)
-    (OUT / "viz_overhead.json").write_text(json.dumps({"machine": machine, "rows": rows}, indent=1))
-    print(f"machine: {machine}")
+    setting = {"task": args.task, "model": f"{args.size} width {args.width}"}
+    write_json("viz_overhead.json", {"setting": setting, "rows": rows}, info)
     return 0
 
 

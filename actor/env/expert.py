@@ -17,6 +17,7 @@ so an expert transition's return is γ^step_left.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -330,23 +331,11 @@ def deconstruct(env: Any, cfg: ExpertConfig) -> Deconstruction:
         else:
             primitive = "place"
             candidates = (place_action(env, cfg, target, hang) for _ in range(cfg.action_tries))
-        action = next(candidates)
-        if action is None:
+        kept = _kept_try(env, cfg, primitive, target, before, candidates)
+        if kept is None:
             episode.invalid = "no free floor to place on"
             return episode
-        for tries_left in range(cfg.action_tries - 1, -1, -1):
-            snap = env.snapshot()
-            next_obs, done, info, verdict = _attempt(env, cfg, primitive, target, before, action)
-            if verdict is None or tries_left == 0:
-                break
-            env.restore(snap)
-            retry = next(candidates, None)  # drawn after the restore: a place candidate needs the held object
-            if retry is None:  # nothing else to try: take the last try again
-                next_obs, done, info, verdict = _attempt(env, cfg, primitive, target, before, action)
-                break
-            action = retry
-        if verdict == TOUCHING:
-            verdict = None  # the last try: allowed by the episode rules
+        action, next_obs, done, info, verdict = kept
         if primitive == "pick" and env.grid.action_space == "6dof":
             hang = float(env.grid.zs[action[3]]) - bottom
         recorded = env.in_hand_image(next_obs.heightmap, action) if primitive == "place" else zeros
@@ -364,13 +353,44 @@ def deconstruct(env: Any, cfg: ExpertConfig) -> Deconstruction:
                 episode.invalid = "step cap before the scene was scattered"
         if episode.invalid:
             return episode
-    t = len(episode.steps)
-    alternates = all(s.primitive == ("pick" if j % 2 == 0 else "place") for j, s in enumerate(episode.steps))
-    if not 2 * (n - 2) <= t <= 2 * n:
-        episode.invalid = f"length {t} outside [{2 * (n - 2)}, {2 * n}]"
-    elif not alternates:
-        episode.invalid = "pick and place do not alternate"
+    episode.invalid = _shape_verdict(episode.steps, n)
     return episode
+
+
+def _kept_try(
+    env: Any, cfg: ExpertConfig, primitive: str, target: int, before: np.ndarray, candidates: Iterator
+) -> tuple[np.ndarray, Observation, bool, dict, str | None] | None:
+    """Try ``candidates`` in turn until one passes (``_attempt``), taking each failed try back with
+    ``env.restore``; returns the action kept with its observation, done, info and verdict, or None when there
+    is no candidate at all. The last try is kept whatever happens."""
+    action = next(candidates)
+    if action is None:
+        return None
+    for tries_left in range(cfg.action_tries - 1, -1, -1):
+        snap = env.snapshot()
+        next_obs, done, info, verdict = _attempt(env, cfg, primitive, target, before, action)
+        if verdict is None or tries_left == 0:
+            break
+        env.restore(snap)
+        retry = next(candidates, None)  # drawn after the restore: a place candidate needs the held object
+        if retry is None:  # nothing else to try: take the last try again
+            next_obs, done, info, verdict = _attempt(env, cfg, primitive, target, before, action)
+            break
+        action = retry
+    if verdict == TOUCHING:
+        verdict = None  # the last try: allowed by the episode rules
+    return action, next_obs, done, info, verdict
+
+
+def _shape_verdict(steps: list[DeconstructionStep], n: int) -> str | None:
+    """Why a finished deconstruction of ``n`` objects has the wrong shape (§6.4), or None: its length must be
+    within [2(n − 2), 2n] and picks and places must alternate."""
+    t = len(steps)
+    if not 2 * (n - 2) <= t <= 2 * n:
+        return f"length {t} outside [{2 * (n - 2)}, {2 * n}]"
+    if not all(s.primitive == ("pick" if j % 2 == 0 else "place") for j, s in enumerate(steps)):
+        return "pick and place do not alternate"
+    return None
 
 
 def reverse(episode: Deconstruction) -> list[Transition]:
