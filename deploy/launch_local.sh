@@ -3,6 +3,7 @@
 # replay + learner + actors with `asrse3 train`. Usage:
 #   deploy/launch_local.sh [--actors N] [--config C] [--viewer] [--minutes M] [--episodes E] [--transitions T]
 #                          [other `asrse3 train` options, e.g. --set learner.pretrain_steps=500 or --rerun-save run.rrd]
+# --set overrides count for the dataset too: `--set env.task=4s` makes and trains on the 4s dataset.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -11,28 +12,47 @@ actors=2
 minutes=10
 transitions=""
 extra=()
+sets=()  # the --set overrides: they decide the task and dataset as much as the YAML does
 while [ $# -gt 0 ]; do
   case "$1" in
     --actors) actors="$2"; shift 2 ;;
     --config) config="$2"; shift 2 ;;
     --minutes) minutes="$2"; shift 2 ;;
     --transitions) transitions="$2"; shift 2 ;;
-    -h|--help) sed -n '2,5p' "$0"; exit 0 ;;
+    --set) sets+=("--set" "$2"); extra+=("$1" "$2"); shift 2 ;;
+    --set=*) sets+=("--set" "${1#--set=}"); extra+=("$1"); shift ;;
+    -h|--help) sed -n '2,6p' "$0"; exit 0 ;;
     *) extra+=("$1"); shift ;;
   esac
 done
 bash deploy/setup_env.sh
 py=.venv/bin/python
-# task, action space and expert size come from the config, so the cached dataset matches the run
-read -r task space n_default < <("$py" -c "
+# task, action space, image size and expert size come from the effective config (YAML + --set), so the
+# cached dataset is the run's own: `--set env.task=4s` makes and uses data/4s-xyt-2000.expert
+read -r task space size n_default < <("$py" - "$config" "${sets[@]+"${sets[@]}"}" <<'PY'
+import sys
 from common.config import load_config
-c = load_config('$config')
-print(c.env.task, c.env.action_space, c.expert.transitions)")
+args = sys.argv[2:]
+c = load_config(sys.argv[1], [args[i + 1] for i in range(0, len(args), 2)])
+print(c.env.task, c.env.action_space, c.env.heightmap_size, c.expert.transitions)
+PY
+)
 transitions="${transitions:-$n_default}"
 mkdir -p data
-expert="data/${task}-${space}-${transitions}.expert"
-echo "launch_local: expert dataset $expert (generated once, then reused)" >&2
-"$py" -m common.cli expert --config "$config" --task "$task" --action-space "$space" --transitions "$transitions" \
-  --workers 2 --seed 0 --out "$expert"
+suffix=""
+[ "$size" = 90 ] || suffix="-hm${size}"
+expert="data/${task}-${space}-${transitions}${suffix}.expert"
+echo "launch_local: task $task, action space $space: expert dataset $expert (generated once, then reused)" >&2
+"$py" -m common.cli expert --config "$config" "${sets[@]+"${sets[@]}"}" --task "$task" --action-space "$space" \
+  --transitions "$transitions" --workers 2 --seed 0 --out "$expert"
+"$py" - "$expert" "$task" "$space" "$size" <<'PY'
+import sys
+from common.dataset import scan_dataset
+path, want = sys.argv[1], dict(zip(("task", "action_space", "heightmap_size"), sys.argv[2:]))
+header = scan_dataset(path).header
+bad = [f"{k} {header.get(k)!r} (run: {v})" for k, v in want.items() if str(header.get(k)) != v]
+if bad:
+    sys.exit(f"launch_local: {path} was made for another run: {', '.join(bad)}; delete it or pass --transitions")
+PY
 exec "$py" -m common.cli train --config "$config" --actors "$actors" --minutes "$minutes" --expert "$expert" \
   "${extra[@]+"${extra[@]}"}"
