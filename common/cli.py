@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "learner": ("learner.cli:learner_main", "run the learner service"),
     "replay": ("replay.cli:replay_main", "run the replay service"),
     "router": ("common.transport:router_main", "run a Zenoh router in-process"),
+    "certs": ("common.certs:certs_main", "make the CA, certificates and passwords of the secure profile"),
     "train": ("common.supervisor:train_main", "run replay, learner and actors on this host"),
     "status": ("common.status:status_main", "print the live picture of a run"),
 }

@@ -167,6 +167,16 @@ class ExpertConfig:
 
 
 @dataclass
+class SecurityConfig:
+    """The secure profile of a role (docs/security.md): client over tls/ only, mutual TLS, user/password."""
+
+    enabled: bool = False  # off: the open profile (no TLS, no authentication, no access control)
+    dir: str = ""  # folder from `asrse3 certs`: ca.pem, <user>.pem, <user>.key, <user>.password
+    user: str = ""  # this process's Zenoh user: replay, learner, operator, inference or actor-<id>
+    # (or ASRSE3_ZENOH_USER); the password comes from a file or the environment, never from the command line
+
+
+@dataclass
 class TransportConfig:
     mode: str = "peer"  # "peer", "client" or "router"
     connect: list[str] = field(default_factory=list)
@@ -174,6 +184,7 @@ class TransportConfig:
     shared_memory: bool = True
     shm_pool_mb: int = 256
     zstd: bool = False
+    security: SecurityConfig = field(default_factory=SecurityConfig)
 
 
 @dataclass

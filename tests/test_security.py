@@ -1,0 +1,264 @@
+"""The secure profile: ACL generation, credential loading, certificate creation, and a real TLS router.
+
+The last tests open a real Zenoh router on loopback with the config ``asrse3 certs`` writes, and real client
+sessions with each user's credentials: what the access-control table forbids must not arrive.
+"""
+
+from __future__ import annotations
+
+import json
+import stat
+import time
+import types
+from pathlib import Path
+
+import pytest
+import zenoh
+from conftest import free_port
+
+from common.certs import certs_main
+from common.config import load_config
+from common.security import (
+    ENV_PASSWORD,
+    ENV_PASSWORD_FILE,
+    ENV_USER,
+    SecurityError,
+    access_control,
+    apply_client_security,
+    credentials,
+    grants,
+    router_config,
+)
+
+RUN = "sec"
+
+
+def _rules_of(acl: dict, user: str) -> list[dict]:
+    (policy,) = [p for p in acl["policies"] if p["subjects"] == [user]]
+    return [r for r in acl["rules"] if r["id"] in policy["rules"]]
+
+
+def _allowed(acl: dict, user: str, message: str, flow: str) -> set[str]:
+    return {
+        k
+        for r in _rules_of(acl, user)
+        if message in r["messages"] and flow in r["flows"]
+        for k in r["key_exprs"]
+    }
+
+
+def test_acl_is_default_deny_with_the_design_table():
+    acl = access_control(RUN, ["0", "7"])
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    assert all(r["permission"] == "allow" for r in acl["rules"])
+    assert len({r["id"] for r in acl["rules"]}) == len(acl["rules"])
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    assert set(subjects) == {"replay", "learner", "operator", "inference", "actor-0", "actor-7"}
+    assert subjects["actor-7"] == {
+        "id": "actor-7",
+        "usernames": ["actor-7"],
+        "cert_common_names": ["actor-7"],
+    }
+    p = f"asrse3/{RUN}"
+    assert _allowed(acl, "actor-7", "put", "ingress") == {f"{p}/transitions/7", f"{p}/stats/actor/7"}
+    assert _allowed(acl, "actor-7", "liveliness_token", "ingress") == {f"{p}/alive/actor/7"}
+    assert _allowed(acl, "actor-7", "declare_queryable", "ingress") == set()
+    assert f"{p}/weights" in _allowed(acl, "actor-7", "put", "egress")  # it receives weights
+    assert _allowed(acl, "learner", "put", "ingress") == {f"{p}/weights", f"{p}/stats/learner/*"}
+    assert _allowed(acl, "replay", "declare_queryable", "ingress") == {f"{p}/sample"}
+    assert _allowed(acl, "learner", "query", "ingress") == {f"{p}/sample"}
+    assert _allowed(acl, "operator", "put", "ingress") == {f"{p}/control"}
+    for user in ("actor-0", "replay", "learner", "inference"):
+        assert f"{p}/control" not in _allowed(acl, user, "put", "ingress"), user
+        assert f"{p}/control" in _allowed(acl, user, "put", "egress"), user
+    for user in ("actor-0", "replay", "operator", "inference"):
+        assert f"{p}/weights" not in _allowed(acl, user, "put", "ingress"), user
+
+
+def test_acl_refuses_unknown_users_and_bad_names():
+    with pytest.raises(SecurityError, match="unknown Zenoh user"):
+        grants("admin")
+    with pytest.raises(ValueError, match="actor id"):
+        access_control(RUN, ["a/b"])
+    with pytest.raises(SecurityError, match="tls/ only"):
+        router_config(Path("/x"), RUN, ["0"], "tcp/0.0.0.0:7447")
+
+
+def _sec(**kw) -> types.SimpleNamespace:
+    return types.SimpleNamespace(enabled=True, dir=kw.get("dir", ""), user=kw.get("user", ""))
+
+
+def test_credentials_from_dir_env_and_file(tmp_path, monkeypatch):
+    for var in (ENV_USER, ENV_PASSWORD, ENV_PASSWORD_FILE):
+        monkeypatch.delenv(var, raising=False)
+    (tmp_path / "actor-3.password").write_text("s3cret\n")
+    assert credentials(_sec(dir=str(tmp_path), user="actor-3")) == ("actor-3", "s3cret")
+    with pytest.raises(SecurityError, match="transport.security.user is empty"):
+        credentials(_sec(dir=str(tmp_path)))
+    monkeypatch.setenv(ENV_USER, "actor-3")
+    assert credentials(_sec(dir=str(tmp_path))) == ("actor-3", "s3cret")
+    with pytest.raises(SecurityError, match=r"cannot read .*learner.password") as err:
+        credentials(_sec(dir=str(tmp_path), user="learner"))
+    assert "s3cret" not in str(err.value)
+    pw_file = tmp_path / "elsewhere"
+    pw_file.write_text("from-file")
+    monkeypatch.setenv(ENV_PASSWORD_FILE, str(pw_file))
+    assert credentials(_sec(user="learner")) == ("learner", "from-file")
+    monkeypatch.setenv(ENV_PASSWORD, "from-env")
+    assert credentials(_sec(user="learner")) == ("learner", "from-env")
+    monkeypatch.delenv(ENV_PASSWORD)
+    pw_file.write_text("  \n")
+    with pytest.raises(SecurityError, match="is empty"):
+        credentials(_sec(user="learner"))
+
+
+def test_config_section_and_client_checks(tmp_path):
+    cfg = load_config(None, ["transport.security.enabled=true", "transport.security.user=replay"])
+    assert cfg.transport.security.enabled and cfg.transport.security.user == "replay"
+    with pytest.raises(ValueError, match="transport.security.password"):
+        load_config(None, ["transport.security.password=x"])  # no way to pass a password on the command line
+    conf = zenoh.Config()
+    t = cfg.transport
+    with pytest.raises(SecurityError, match="needs transport.mode client"):
+        apply_client_security(conf, t)
+    t.mode, t.connect = "client", ["tcp/127.0.0.1:7447"]
+    with pytest.raises(SecurityError, match="tls/ endpoints only"):
+        apply_client_security(conf, t)
+    t.connect, t.security.dir = ["tls/localhost:7447"], str(tmp_path)
+    (tmp_path / "replay.password").write_text("pw")
+    with pytest.raises(SecurityError, match="CA certificate"):
+        apply_client_security(conf, t)
+
+
+@pytest.fixture(scope="module")
+def secrets_dir(tmp_path_factory) -> tuple[Path, int]:
+    out = tmp_path_factory.mktemp("secure")
+    port = free_port()
+    assert (
+        certs_main(["--out", str(out), "--actors", "2", "--run", RUN, "--listen", f"tls/127.0.0.1:{port}"])
+        == 0
+    )
+    return out, port
+
+
+def test_certs_files_permissions_and_chain(secrets_dir):
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    out, _ = secrets_dir
+    users = ["replay", "learner", "operator", "inference", "actor-0", "actor-1"]
+    for name in ["ca", "router", *users]:
+        assert stat.S_IMODE((out / f"{name}.key").stat().st_mode) == 0o600, name
+    for user in users:
+        assert stat.S_IMODE((out / f"{user}.password").stat().st_mode) == 0o600
+    assert stat.S_IMODE((out / "users.txt").stat().st_mode) == 0o600
+    dictionary = dict(line.split(":", 1) for line in (out / "users.txt").read_text().splitlines())
+    assert set(dictionary) == set(users)
+    assert dictionary["actor-1"] == (out / "actor-1.password").read_text().strip()
+    ca = x509.load_pem_x509_certificate((out / "ca.pem").read_bytes())
+    for name in ["router", "actor-1"]:
+        cert = x509.load_pem_x509_certificate((out / f"{name}.pem").read_bytes())
+        cert.verify_directly_issued_by(ca)
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == name
+    router = x509.load_pem_x509_certificate((out / "router.pem").read_bytes())
+    sans = router.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "localhost" in sans.get_values_for_type(x509.DNSName)
+    conf = json.loads((out / "router.json5").read_text().split("\n", 1)[1])
+    assert conf["transport"]["link"]["protocols"] == ["tls"]
+    assert conf["access_control"]["default_permission"] == "deny"
+
+
+def _client(out: Path, port: int, user: str | None, **over) -> zenoh.Session:
+    conf = zenoh.Config()
+    endpoint = over.get("endpoint", f"tls/localhost:{port}")
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if user is not None:
+        sec = _sec(dir=str(out), user=user)
+        apply_client_security(conf, types.SimpleNamespace(mode="client", connect=[endpoint], security=sec))
+    for key, value in over.get("json5", {}).items():
+        conf.insert_json5(key, json.dumps(value))
+    return zenoh.open(conf)
+
+
+@pytest.fixture(scope="module")
+def router(secrets_dir):
+    out, port = secrets_dir
+    session = zenoh.open(zenoh.Config.from_file(str(out / "router.json5")))
+    yield out, port
+    session.close()
+
+
+def test_refused_at_open_without_valid_credentials(router, monkeypatch):
+    out, port = router
+    ca = str(out / "ca.pem")
+    tls = {"root_ca_certificate": ca, "connect_certificate": str(out / "actor-0.pem")}
+    tls |= {"connect_private_key": str(out / "actor-0.key"), "enable_mtls": True}
+    cases = {
+        "no credentials at all": {"json5": {"transport/link/tls": {"root_ca_certificate": ca}}},
+        "certificate but no password": {"json5": {"transport/link/tls": tls}},
+        "plain tcp to the TLS port": {"endpoint": f"tcp/127.0.0.1:{port}"},
+    }
+    for what, over in cases.items():
+        with pytest.raises(zenoh.ZError):
+            _client(out, port, None, **over).close()
+            pytest.fail(f"{what}: the router accepted the session")
+    monkeypatch.setenv(ENV_PASSWORD, "wrong-password")
+    with pytest.raises(zenoh.ZError):
+        _client(out, port, "actor-0").close()
+
+
+def test_acl_stops_what_the_table_forbids(router):
+    out, port = router
+    p = f"asrse3/{RUN}"
+    s = {u: _client(out, port, u) for u in ("learner", "replay", "operator", "actor-0", "actor-1")}
+    got: dict[str, list] = {k: [] for k in ("a0_weights", "a0_control", "replay_transitions", "op_stats")}
+    try:
+        s["actor-0"].declare_subscriber(
+            f"{p}/weights", lambda x: got["a0_weights"].append(x.payload.to_bytes())
+        )
+        s["actor-0"].declare_subscriber(
+            f"{p}/control", lambda x: got["a0_control"].append(x.payload.to_bytes())
+        )
+        s["replay"].declare_subscriber(
+            f"{p}/transitions/*", lambda x: got["replay_transitions"].append(str(x.key_expr))
+        )
+        s["operator"].declare_subscriber(f"{p}/stats/**", lambda x: got["op_stats"].append(str(x.key_expr)))
+        s["replay"].declare_queryable(f"{p}/sample", lambda q: (q.reply(q.key_expr, b"real batch"), q.drop()))
+        s["actor-1"].declare_queryable(f"{p}/sample", lambda q: (q.reply(q.key_expr, b"FAKE"), q.drop()))
+        s["learner"].declare_queryable(
+            f"{p}/weights/latest", lambda q: (q.reply(q.key_expr, b"w1"), q.drop())
+        )
+        time.sleep(1.0)
+        s["learner"].put(f"{p}/weights", b"real weights")
+        s["actor-1"].put(f"{p}/weights", b"poison")
+        s["actor-0"].put(f"{p}/transitions/0", b"own")
+        s["actor-0"].put(f"{p}/transitions/1", b"impersonated")
+        s["actor-0"].put(f"{p}/stats/actor/0", b"own stats")
+        s["actor-0"].put(f"{p}/stats/learner/0", b"fake learner stats")
+        for sender in ("actor-1", "replay", "learner"):
+            s[sender].put(f"{p}/control", b"stop")
+        s["operator"].put(f"{p}/control", b"operator stop")
+        time.sleep(1.0)
+
+        def answers(user: str, key: str) -> list[bytes]:
+            return [r.ok.payload.to_bytes() for r in s[user].get(key, timeout=2.0) if r.ok is not None]
+
+        assert answers("learner", f"{p}/sample") == [b"real batch"]
+        assert answers("actor-0", f"{p}/sample") == []
+        assert answers("actor-0", f"{p}/weights/latest") == [b"w1"]
+        assert got["a0_weights"] == [b"real weights"]
+        assert got["a0_control"] == [b"operator stop"]
+        assert got["replay_transitions"] == [f"{p}/transitions/0"]
+        assert got["op_stats"] == [f"{p}/stats/actor/0"]
+        tokens = [s["actor-0"].liveliness().declare_token(f"{p}/alive/actor/{k}") for k in ("0", "1")]
+        tokens.append(s["actor-0"].liveliness().declare_token(f"{p}/alive/learner/0"))
+        time.sleep(0.5)
+        alive = [
+            str(r.ok.key_expr) for r in s["operator"].liveliness().get(f"{p}/alive/**", timeout=2.0) if r.ok
+        ]
+        assert alive == [f"{p}/alive/actor/0"]
+    finally:
+        for session in s.values():
+            session.close()
