@@ -25,50 +25,50 @@ class ConfigError(Asrse3Error, ValueError):
 
 @dataclass
 class RunConfig:
-    name: str = "default"
-    seed: int = 0
-    out_dir: str = "runs"
+    name: str = "default"  # run name: the Zenoh key prefix and the run folder <out_dir>/<name>
+    seed: int = 0  # base seed of envs, exploration and network initialisation
+    out_dir: str = "runs"  # folder that holds the run folders
     success_window: int = 1000  # episodes in the moving average of the success curve (the paper's 1000)
 
 
 @dataclass
 class EnvConfig:
-    task: str = "2s"
-    action_space: str = "xyt"  # "xyt" or "6dof"
-    workspace_x: tuple[float, float] = (0.35, 0.65)
-    workspace_y: tuple[float, float] = (-0.15, 0.15)
-    workspace_z: tuple[float, float] = (0.0, 0.3)
-    heightmap_size: int = 90
-    time_step: float = 1.0 / 240.0
-    gravity: float = -9.81
-    solver_iterations: int = 50
-    floor_stiffness: float = 3000.0
-    floor_damping: float = 100.0
-    friction: float = 1.0
-    block_scale: float = 0.6
-    object_mass: float = 0.1
-    max_steps: int = 0  # 0: the task's own cap (10, or 20 for h4)
-    settle_max_steps: int = 120
-    settle_linear: float = 0.001  # m/s
-    settle_angular: float = 0.01  # rad/s
-    perlin_noise: float = 0.0  # amplitude in metres; 0 disables it
-    pick_z_offset: float = 0.015
-    place_z_offset: float = 0.015
+    task: str = "2s"  # task name (docs/environment.md §4), e.g. 2s, 4h1, h4, imdis, ramp-h3
+    action_space: str = "xyt"  # "xyt" (x, y, θ) or "6dof" (x, y, z, θ, φ, ψ)
+    workspace_x: tuple[float, float] = (0.35, 0.65)  # m, workspace in x (world frame)
+    workspace_y: tuple[float, float] = (-0.15, 0.15)  # m, workspace extent in y
+    workspace_z: tuple[float, float] = (0.0, 0.3)  # m, heights the heightmap is clipped to
+    heightmap_size: int = 90  # heightmap pixels per side (0.3 m / 90 = 3.3 mm a pixel)
+    time_step: float = 1.0 / 240.0  # s, pybullet simulation step
+    gravity: float = -9.81  # m/s², along z
+    solver_iterations: int = 50  # pybullet constraint solver iterations per step
+    floor_stiffness: float = 3000.0  # contact stiffness of the floor plane
+    floor_damping: float = 100.0  # contact damping of the floor plane
+    friction: float = 1.0  # lateral friction of objects and fingers
+    block_scale: float = 0.6  # object size as a multiple of the 5 cm reference block (0.6: a 3 cm cube)
+    object_mass: float = 0.1  # kg per object
+    max_steps: int = 0  # actions per episode; 0: the task's own cap (10, or 20 for h4)
+    settle_max_steps: int = 120  # cap on simulation steps spent waiting for objects to come to rest
+    settle_linear: float = 0.001  # m/s, objects count as at rest below this speed
+    settle_angular: float = 0.01  # rad/s, and below this angular speed
+    perlin_noise: float = 0.0  # m, amplitude of Perlin noise added to the heightmap; 0 disables it
+    pick_z_offset: float = 0.015  # m, a pick closes this far below the top of the picked pixel
+    place_z_offset: float = 0.015  # m, a place releases this far above the top of the place pixel
     # Floating gripper (docs/environment.md §2; env-core engineer)
     gripper_open_width: float = 0.065  # m between the open jaws (random shapes are up to 4.9 cm wide)
     approach_distance: float = 0.1  # m from the pre-pose to the pose, along the approach axis
     approach_steps: int = 20  # simulated approach / descent, decelerating to the pose
     close_steps: int = 25  # cap; closing ends early when the fingers stall
-    lift_steps: int = 12
+    lift_steps: int = 12  # simulated steps of the lift back to the pre-pose
     finger_speed: float = 0.5  # m/s per finger
     grip_force: float = 5.0  # N per finger
     gripper_max_force: float = 500.0  # N of the constraints that move the gripper and hold the grasp
     # Initial placement and goal structures (docs/environment.md §3, §6.1; tasks engineer)
     scatter_padding: float = 0.045  # border padding of object centres
     scatter_padding_big: float = 0.06  # the same for bricks and roofs
-    scatter_min_distance: float = 0.072
+    scatter_min_distance: float = 0.072  # m, least distance between scattered object centres
     scatter_min_distance_big: float = 0.102  # pairs involving a brick or roof
-    drop_height: float = 0.02
+    drop_height: float = 0.02  # m, scattered objects are dropped from this far above the floor
     goal_base_gap: tuple[float, float] = (0.063, 0.066)  # base centre distance, h2/h3/h4
     goal_base_gap_im: tuple[float, float] = (0.081, 0.084)  # the same for imdis/imran/imh2/imh3
     reset_settle_steps: int = 240  # cap on settling a freshly built scene (scatter or goal structure)
@@ -76,14 +76,14 @@ class EnvConfig:
     # Ramp boards (docs/environment.md §5)
     ramp_board_size: tuple[float, float, float] = (0.4, 0.2, 0.01)  # along the strip, up the slope, thick
     ramp_inner_offset: tuple[float, float] = (0.02, 0.10)  # inner edge from the centre line, each side
-    ramp_slope_deg: tuple[float, float] = (0.0, 30.0)
+    ramp_slope_deg: tuple[float, float] = (0.0, 30.0)  # degrees, range of each board's slope
     ramp_height: tuple[float, float] = (0.0, 0.01)  # inner-edge height
 
 
 @dataclass
 class ModelConfig:
-    architecture: str = "asrse3"  # "asrse3" or "fcn"
-    size: str = "compact"  # "paper" or "compact"
+    architecture: str = "asrse3"  # "asrse3" (the q1..q5 chain) or "fcn" (one net, 8 θ maps)
+    size: str = "compact"  # "paper" (the paper's layer sizes) or "compact" (pooled heads)
     width: float = 1.0  # channel multiplier (tests and CPU runs use < 1)
     # Scale of the x-y-θ q2 input (f2 crop and in-hand image, metres → pixel units). docs/method.md scales only
     # the 6-DOF crops (×300, to match the voxel counts); unscaled x-y-θ crops (0–0.03) left θ at chance in
@@ -93,16 +93,16 @@ class ModelConfig:
 
 @dataclass
 class AgentConfig:
-    algorithm: str = "sdqfd"  # sdqfd | dqfd | adet | dqn | bc
-    gamma: float = 0.9
-    target: str = "nstep"  # "nstep" or "1step"
-    margin: float = 0.1
-    margin_weight: float = 0.1
-    margin_variant: str = "paper"  # "paper" or "reference" (the released code)
-    adet_beta_q1: float = 10.0
-    adet_beta_rest: float = 1.0
-    adet_weight: float = 0.01
-    huber_delta: float = 1.0
+    algorithm: str = "sdqfd"  # loss: sdqfd | dqfd | adet | dqn | bc (docs/method.md §3)
+    gamma: float = 0.9  # discount factor
+    target: str = "nstep"  # "nstep": every level to r + γ max q_n(s'); "1step": the appendix's chain
+    margin: float = 0.1  # l, the large-margin penalty of non-expert actions (SDQfD, DQfD)
+    margin_weight: float = 0.1  # weight of the margin loss next to the TD loss (SDQfD, DQfD)
+    margin_variant: str = "paper"  # SDQfD margin as in the paper or as in the released code ("reference")
+    adet_beta_q1: float = 10.0  # ADET softmax temperature β of the q1 level
+    adet_beta_rest: float = 1.0  # ADET softmax temperature β of the q2..q5 levels
+    adet_weight: float = 0.01  # weight of the ADET cross-entropy loss
+    huber_delta: float = 1.0  # δ of the Huber TD loss
     explore_min_height: float = 0.01  # m; ε-random pixels are drawn among pixels above it (any pixel if none)
 
 
@@ -110,49 +110,49 @@ class AgentConfig:
 class LearnerConfig:
     device: str = "auto"  # "auto", "cpu", "cuda"
     precision: str = "auto"  # "auto" (bf16 autocast on CPU, fp32 on CUDA), "fp32", "bf16"
-    lr: float = 5e-5
-    weight_decay: float = 1e-5
-    grad_clamp: float = 1.0
-    batch_size: int = 32
-    target_update: int = 100
-    pretrain_steps: int = 10000
+    lr: float = 5e-5  # Adam learning rate
+    weight_decay: float = 1e-5  # Adam L2 weight decay
+    grad_clamp: float = 1.0  # every gradient element is clamped to [-grad_clamp, grad_clamp]
+    batch_size: int = 32  # transitions per update
+    target_update: int = 100  # updates between copies of the online nets into the target nets
+    pretrain_steps: int = 10000  # updates on expert data before self-play starts
     total_steps: int = 0  # 0: until the actors' episode budget is spent
-    weights_every: int = 100
-    checkpoint_seconds: float = 300.0
-    prefetch: int = 2
+    weights_every: int = 100  # updates between weight broadcasts to the actors
+    checkpoint_seconds: float = 300.0  # s between learner checkpoints (and one at the end)
+    prefetch: int = 2  # batches requested ahead of the update that needs them
     threads: int = 0  # torch intra-op threads; 0 leaves torch's default
 
 
 @dataclass
 class ReplayConfig:
-    selfplay_capacity: int = 100_000
-    expert_fraction: float = 0.5
-    min_size: int = 32
-    samples_per_insert: float = 6.4
+    selfplay_capacity: int = 100_000  # self-play table size (FIFO); expert rows are kept
+    expert_fraction: float = 0.5  # share of each batch drawn from the expert table
+    min_size: int = 32  # self-play transitions stored before the replay serves self-play batches
+    samples_per_insert: float = 6.4  # target samples per inserted transition
     # Allowed deviation from the target ratio, in samples per insert: the learner waits above spi + error,
     # the actors (with limit_actors) are held below spi − error, so a whole run stays within the band.
     spi_error: float = 0.5
     limit_actors: bool = True  # two-sided limiter: hold actors back (``flow`` hold/go) when they run ahead
-    expert_path: str = ""
+    expert_path: str = ""  # expert dataset file loaded into the expert table at start (--expert)
     storage_dir: str = ""  # segment log folder; "" means <run dir>/replay
-    segment_bytes: int = 64 * 1024 * 1024
+    segment_bytes: int = 64 * 1024 * 1024  # bytes after which the replay's durable log starts a new segment
 
 
 @dataclass
 class ActorConfig:
-    count: int = 2
-    epsilon_start: float = 0.0
-    epsilon_end: float = 0.0
-    epsilon_episodes: int = 20000
-    outbox_size: int = 1024
-    resend_seconds: float = 2.0
+    count: int = 2  # actor processes `asrse3 train` starts
+    epsilon_start: float = 0.0  # ε of ε-greedy exploration at the first episode
+    epsilon_end: float = 0.0  # ε after epsilon_episodes episodes of the whole run
+    epsilon_episodes: int = 20000  # episodes (all actors together) of the linear ε schedule
+    outbox_size: int = 1024  # transitions an actor holds unacknowledged before send blocks
+    resend_seconds: float = 2.0  # s before an unacked transition is resent (≥ 4× ack RTT)
     episodes: int = 0  # per actor; 0 means unbounded
 
 
 @dataclass
 class ExpertConfig:
-    transitions: int = 50_000
-    workers: int = 1
+    transitions: int = 50_000  # expert transitions `asrse3 expert` generates
+    workers: int = 1  # expert generator processes
     place_border: float = 0.06  # m, placed objects stay this far inside the workspace border
     place_clearance: float = 0.081  # m, xy distance of a placed object from every other object
     place_clearance_min: float = 0.075  # m, the same when no spot has place_clearance (crowded floors)
@@ -179,17 +179,17 @@ class SecurityConfig:
 @dataclass
 class TransportConfig:
     mode: str = "peer"  # "peer", "client" or "router"
-    connect: list[str] = field(default_factory=list)
-    listen: list[str] = field(default_factory=list)
-    shared_memory: bool = True
-    shm_pool_mb: int = 256
-    zstd: bool = False
+    connect: list[str] = field(default_factory=list)  # Zenoh endpoints to connect to, e.g. tcp/10.0.0.5:7447
+    listen: list[str] = field(default_factory=list)  # Zenoh endpoints to listen on
+    shared_memory: bool = True  # Zenoh shared memory for large payloads between processes on one host
+    shm_pool_mb: int = 256  # MiB of the shared-memory pool (weights need more than Zenoh's 16 MiB default)
+    zstd: bool = False  # zstd-compress transitions, batches and weights on the wire
     security: SecurityConfig = field(default_factory=SecurityConfig)
 
 
 @dataclass
 class VizConfig:
-    enabled: bool = False
+    enabled: bool = False  # log to Rerun (a viewer with connect, else a file with save)
     connect: str = ""  # gRPC url of a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy
     save: str = ""  # .rrd path; used when connect is empty
     every: int = 10  # log every N-th actor step (≈ 6 ms a frame here: every 10th costs ~2 %)
