@@ -7,15 +7,16 @@ insert; ``SampleToInsertRatio`` keeps the measured ratio inside ``[spi − error
 - the learner: a batch of n is served only when the tables hold ``min_size`` transitions and
   ``samples + n <= (spi + error) · inserts`` (in pretraining only ``min_size`` applies: the expert data is
   fixed, and pretraining batches are not counted);
-- the actors (``replay.limit_actors``): they are told to *hold* while
-  ``inserts > samples / (spi − error) + slack`` and *go* again once the learner has caught up. Inserts
-  themselves are never refused, so a transition in flight when the hold starts is still stored.
+- the actors (``replay.limit_actors``): they are told to *hold* while the ratio is below ``hold_at =
+  spi − error / 2`` (inserts run ahead of ``samples / hold_at``) and the learner is free to sample, and *go*
+  again once the learner has caught up. Inserts themselves are never refused: a transition in flight when
+  the hold starts is still stored, which is why the gate closes halfway into the lower half of the band —
+  the few transitions in flight cannot carry a run's ratio below ``spi − error``.
 
-Why neither side can wait for the other forever: while the tables are below ``min_size`` actors always go,
-and ``slack = ceil(max_batch / (spi − error))`` inserts of head room mean that whenever the actors are held,
-``samples + max_batch <= (spi + error) · inserts`` holds, i.e. the learner may sample (the proof is one line:
-held ⇒ (inserts − slack)·(spi − error) > samples ⇒ samples + max_batch < (spi − error)·inserts ≤
-(spi + error)·inserts). With ``spi <= error`` the lower bound is 0 and actors are never held.
+Neither side can wait for the other forever: actors are held only while ``samples + max_batch <=
+(spi + error) · inserts`` (the learner may sample) and never while the tables are below ``min_size`` (the
+replay must fill; pretraining never holds them either, as its batches do not count). With ``spi <= error``
+the lower bound is 0 and actors are never held.
 
 After a restart the counters start from ``samples = spi · inserts`` (on target), so restored data hands
 neither side a burst of credit. ``measured`` is the ratio over this process's own self-play counts.
@@ -59,9 +60,10 @@ class SampleToInsertRatio:
         """Fewest samples per insert before actors are held (0: never held)."""
         return max(self.samples_per_insert - self.error, 0.0)
 
-    def slack(self, batch: int) -> int:
-        """Inserts of head room above ``samples / lower`` that keep a ``batch`` request servable."""
-        return math.ceil(batch / self.lower) if self.lower > 0 else 0
+    @property
+    def hold_at(self) -> float:
+        """Actors are held below this ratio: halfway into the lower half of the band."""
+        return self.samples_per_insert - self.error / 2.0
 
 
 class RateLimiter:
@@ -87,7 +89,7 @@ class RateLimiter:
         self._base = (0, 0)  # (inserts, samples) at restore: ``measured`` excludes them
         self._refused_since: float | None = None
         self._held_since: float | None = None
-        self._largest = max_batch  # the largest batch asked for so far sizes the actors' slack
+        self._largest = max_batch  # the largest batch asked for so far: holds leave room for it
 
     @classmethod
     def from_config(cls, rc, batch_size: int) -> RateLimiter:  # noqa: ANN001 - ReplayConfig
@@ -129,13 +131,14 @@ class RateLimiter:
             self.samples += n
 
     def flow(self, size: int, now: float = 0.0) -> str:
-        """``hold`` when the actors are ahead of the learner by more than the band allows, else ``go``."""
+        """``hold`` while the actors are ahead of the learner (and the learner may sample), else ``go``."""
         lim = self.limits
         held = (
             lim.limit_actors
             and lim.lower > 0
             and size >= lim.min_size
-            and (self.inserts - lim.slack(self._largest)) * lim.lower > self.samples
+            and self.samples < lim.hold_at * self.inserts
+            and self.samples + self._largest <= lim.upper * self.inserts
         )
         if held and self._held_since is None:
             self._held_since = now

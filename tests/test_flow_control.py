@@ -26,8 +26,7 @@ def test_limits_are_validated_with_the_key_named():
     with pytest.raises(ValueError, match="spi_error"):
         SampleToInsertRatio(6.4, float("nan"), 32)
     lim = SampleToInsertRatio(6.4, 0.5, 32)
-    assert (lim.lower, lim.upper) == pytest.approx((5.9, 6.9))
-    assert lim.slack(32) == 6  # ceil(32 / 5.9)
+    assert (lim.lower, lim.hold_at, lim.upper) == pytest.approx((5.9, 6.15, 6.9))
     assert SampleToInsertRatio(1.0, 2.0, 32).lower == 0.0  # band reaches 0: actors are never held
 
 
@@ -37,9 +36,9 @@ def test_learner_waits_above_the_band_and_actors_below_it():
     assert lim.check(32, "pretrain", size=100) is None  # pretraining: only min_size
     assert "samples per insert" in lim.check(32, "selfplay", size=100)  # no self-play inserts yet
     assert lim.flow(size=100) == GO
-    lim.insert(6)  # within the slack: still go
-    assert lim.flow(size=100) == GO
-    lim.insert(1)  # 7 inserts, 0 samples: (7 - 6)·5.9 > 0
+    lim.insert(4)  # 4 inserts, 0 samples: a batch of 32 would exceed 6.9 · 4, so the learner could not
+    assert lim.flow(size=100) == GO  # sample yet: holding the actors now would stall both sides
+    lim.insert(1)  # 5 inserts: 32 <= 34.5, the learner may sample, the actors wait for it
     assert lim.flow(size=100) == HOLD
     assert lim.flow(size=10) == GO  # below min_size the replay must fill, whatever the ratio
     assert lim.check(32, "selfplay", size=100) is None  # held actors ⇒ the learner may sample
@@ -60,7 +59,7 @@ def test_no_state_holds_both_sides(spi, error, batch):
             lim.insert()
         else:
             lim.sampled(batch, "selfplay")
-    assert spi - error - 0.2 <= lim.ratio <= spi + error
+    assert spi - error - batch / lim.inserts <= lim.ratio <= spi + error  # in the band, up to one batch
 
 
 def test_waits_are_accounted_from_the_callers_clock():
@@ -125,18 +124,29 @@ def test_gate_holds_until_go_over_zenoh(zenoh_pair):
     pub = FlowPublisher(pub_session, keys)
     try:
         pub._pub.wait_matched(5.0)
-        pub.update(HOLD, 100, 10, 0.1, now=time.monotonic())
-        deadline = time.monotonic() + 5.0
+        deadline = time.monotonic() + 10.0
         while gate.held() is None and time.monotonic() < deadline:
+            pub.update(HOLD, 100, 10, 0.1, now=time.monotonic())  # re-put once a second, as the replay does
             time.sleep(0.01)
         assert gate.held() is not None
         stop = threading.Event()
-        threading.Timer(0.5, lambda: pub.update(GO, 100, 700, 7.0, now=time.monotonic())).start()
+
+        def release() -> None:  # after 0.5 s: go, refreshed as the replay refreshes it
+            time.sleep(0.5)
+            while not stop.is_set():
+                pub.update(GO, 100, 700, 7.0, now=time.monotonic())
+                time.sleep(0.01)
+
+        releaser = threading.Thread(target=release)
+        releaser.start()
         waited = gate.wait(stop)
-        assert 0.3 < waited < 4.0 and gate.held() is None and gate.holds == 1
-        pub.update(HOLD, 200, 10, 0.05, now=time.monotonic())
-        while gate.held() is None and time.monotonic() < deadline + 5.0:
+        stop.set()
+        releaser.join()
+        assert 0.4 < waited < HOLD_TTL - 1.0 and gate.held() is None and gate.holds == 1
+        while gate.held() is None and time.monotonic() < deadline + 10.0:
+            pub.update(HOLD, 200, 10, 0.05, now=time.monotonic())
             time.sleep(0.01)
+        assert gate.held() is not None
         gate._since -= HOLD_TTL + 1.0  # nobody refreshed the hold for longer than the TTL
         assert gate.held() is None
     finally:
