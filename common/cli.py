@@ -18,6 +18,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("replay.cli:replay_main", "run the replay service"),
     "router": ("common.transport:router_main", "run a Zenoh router in-process"),
     "certs": ("common.certs:certs_main", "make the CA, certificates and passwords of the secure profile"),
+    "inference": ("actor.inference:inference_main", "serve batched greedy actions to remote actors"),
+    "serve": ("actor.serve:serve_main", "serve a trained checkpoint's policy to a robot client"),
     "train": ("common.supervisor:train_main", "run replay, learner and actors on this host"),
     "status": ("common.status:status_main", "print the live picture of a run"),
 }

@@ -147,6 +147,9 @@ class ActorConfig:
     outbox_size: int = 1024  # transitions an actor holds unacknowledged before send blocks
     resend_seconds: float = 2.0  # s before an unacked transition is resent (≥ 4× ack RTT)
     episodes: int = 0  # per actor; 0 means unbounded
+    # "local" or "remote": remote actors ask an inference server (asrse3 inference) for every greedy action and
+    # never build the networks nor receive weights; local ones run the chain on broadcast weights (docs/inference.md)
+    inference: str = "local"
 
 
 @dataclass
@@ -164,6 +167,17 @@ class ExpertConfig:
     move_tolerance: float = 0.005  # m, a step may move only the handled object further than this
     place_drop: float = 0.002  # m, 6-DOF places release the object this far above its support
     action_tries: int = 6  # candidate actions tried per expert step (a failed try is taken back)
+
+
+@dataclass
+class InferenceConfig:
+    """The inference servers of remote-mode actors and the ``asrse3 serve`` policy server (docs/inference.md)."""
+
+    max_batch: int = 16  # a batch of act requests closes at this many requests or after max_wait_ms
+    max_wait_ms: float = 5.0  # ms after a batch's first request arrived at which the batch closes, full or not
+    device: str = "auto"  # "auto" (CUDA when present), "cpu", "cuda"; precision follows learner.precision
+    timeout_s: float = 2.0  # a remote actor's wait for one reply before it retries (another server if any)
+    retries: int = 3  # tries after the first; when all fail the actor drops the episode, never guesses
 
 
 @dataclass
@@ -206,6 +220,7 @@ class Config:
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     actor: ActorConfig = field(default_factory=ActorConfig)
     expert: ExpertConfig = field(default_factory=ExpertConfig)
+    inference: InferenceConfig = field(default_factory=InferenceConfig)
     transport: TransportConfig = field(default_factory=TransportConfig)
     viz: VizConfig = field(default_factory=VizConfig)
 
@@ -285,6 +300,8 @@ def _validate(cfg: Config) -> None:
         "learner.device": (cfg.learner.device, ("auto", "cpu", "cuda")),
         "learner.precision": (cfg.learner.precision, ("auto", "fp32", "bf16")),
         "transport.mode": (cfg.transport.mode, ("peer", "client", "router")),
+        "actor.inference": (cfg.actor.inference, ("local", "remote")),
+        "inference.device": (cfg.inference.device, ("auto", "cpu", "cuda")),
     }
     for key, (value, allowed) in choices.items():
         if value not in allowed:
@@ -297,6 +314,14 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("config key 'model.width' must be positive")
     if cfg.run.success_window < 1:
         raise ConfigError(f"config key 'run.success_window' = {cfg.run.success_window} must be >= 1")
+    inf = cfg.inference
+    if not 1 <= inf.max_batch <= 1024:
+        raise ConfigError(f"config key 'inference.max_batch' = {inf.max_batch} must lie in [1, 1024]")
+    if inf.max_wait_ms < 0 or inf.timeout_s <= 0 or inf.retries < 0:
+        raise ConfigError(
+            "config keys 'inference.max_wait_ms' (>= 0), 'inference.timeout_s' (> 0) and "
+            f"'inference.retries' (>= 0) are out of range: {inf.max_wait_ms}, {inf.timeout_s}, {inf.retries}"
+        )
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:

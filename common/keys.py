@@ -72,6 +72,10 @@ class Keys:
     def alive_all(self) -> str:
         return f"{self.prefix}/alive/**"
 
+    def alive_of(self, role: str) -> str:
+        """The liveliness tokens of every process of ``role`` (e.g. the inference servers an actor picks from)."""
+        return f"{self.prefix}/alive/{check_chunk(role, 'role')}/*"
+
     @property
     def control(self) -> str:
         return f"{self.prefix}/control"
@@ -80,6 +84,14 @@ class Keys:
     def flow(self) -> str:
         """The replay's flow-control state for the self-play actors (hold / go, ``common.flow``)."""
         return f"{self.prefix}/flow"
+
+    def act(self, server: str | int) -> str:
+        """The queryable of inference server ``server``: an act request in, an act reply out."""
+        return f"{self.prefix}/act/{check_chunk(str(server), 'inference server id')}"
+
+    def serve_act(self, name: str) -> str:
+        """The queryable of ``asrse3 serve --name <name>``: a robot's serve request in, a serve reply out."""
+        return f"{self.prefix}/serve/{check_chunk(name, 'policy server name')}/act"
 
     @staticmethod
     def last_chunk(key: str) -> str:

@@ -1,0 +1,376 @@
+"""The inference role, ``asrse3 inference`` (docs/inference.md): the greedy chain for remote-mode actors, batched.
+
+    server = InferenceServer(cfg, "0")
+    server.run(stop)            # until ``stop`` is set, SIGTERM/SIGINT (the CLI) or a ``control`` stop
+
+SEED RL's split: actors send observations, this process holds the networks and answers with actions.
+
+- Requests arrive on the queryable ``act/<id>``; the callback only timestamps and enqueues them. A batch
+  closes at ``inference.max_batch`` requests or ``inference.max_wait_ms`` after its first request arrived;
+  the batch runs as one greedy-chain forward pass (``learner.agent.Policy.act``, ε = 0) on
+  ``inference.device`` in ``learner.precision`` — the local actor's chain and precision, so a remote action
+  equals the local one for the same weights and observation. ε stays with the actor.
+- Every reply carries the policy version that chose it and the batch size; Q-maps only when asked.
+  A malformed request gets an ``error`` reply (``bad_request``) and costs no other request its answer;
+  before the first weights every request gets ``no_weights`` (actors wait and ask again).
+- Weights come like an actor's: the newest broadcast on ``weights`` (RingChannel(1)), ``weights/latest``
+  until the first arrives. A background thread receives and decodes them; the serving loop swaps them in
+  between two batches, never during a forward pass.
+- Presence: the liveliness token ``alive/inference/<id>``, which remote actors watch to pick a server and
+  to fail over. Stats on ``stats/inference/<id>`` every ``STATS_SECONDS``: requests, batches, batching factor
+  (requests per forward pass), wait and service latency p50/p99, weights version.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from actor.policy import ArchitectureMismatch
+from common.act_wire import (
+    ActRequest,
+    decode_act_request,
+    encode_act_reply,
+    encode_error,
+    request_id_of,
+)
+from common.config import Config
+from common.keys import Keys, check_chunk
+from common.transport import DataPublisher, LatestSubscriber, QueueSubscriber, declare_alive, query_once
+from common.wire import Weights, WireError, WireSpec, decode_control, decode_weights, encode_stats
+from learner.agent import Policy
+
+log = logging.getLogger("asrse3.inference")
+
+STATS_SECONDS = 2.0
+WEIGHTS_QUERY_TIMEOUT = 2.0
+POLL_SECONDS = 0.1
+LATENCY_WINDOW = 4096
+
+
+@dataclass
+class Pending:
+    """One request waiting in the queue: when it arrived and the zenoh query to answer."""
+
+    arrived: float
+    query: Any
+
+
+@dataclass
+class ServerCounters:
+    """What the server did; the test and the stats message read it."""
+
+    requests: int = 0
+    batches: int = 0
+    bad_requests: int = 0
+    no_weights: int = 0
+    bad_weights: int = 0
+    weights_applied: int = 0
+    batch_sizes: list[int] = field(default_factory=list)
+    waits_ms: list[float] = field(default_factory=list)  # first arrival → batch closed
+    service_ms: list[float] = field(default_factory=list)  # arrival → reply sent, per request
+
+    def record_batch(self, size: int, wait_ms: float) -> None:
+        """A batch about to be answered (counted before its replies go out, so a reader sees it)."""
+        self.batches += 1
+        self.requests += size
+        self._keep(self.batch_sizes, [size])
+        self._keep(self.waits_ms, [wait_ms])
+
+    def record_service(self, service_ms: list[float]) -> None:
+        self._keep(self.service_ms, service_ms)
+
+    @staticmethod
+    def _keep(values: list, new: list) -> None:
+        values.extend(new)
+        del values[:-LATENCY_WINDOW]
+
+    def summary(self) -> dict[str, float]:
+        def pct(values: list[float], q: float) -> float:
+            return float(np.percentile(values, q)) if values else 0.0
+
+        return {
+            "requests": self.requests,
+            "batches": self.batches,
+            "batching_factor": self.requests / max(self.batches, 1),
+            "bad_requests": self.bad_requests,
+            "no_weights": self.no_weights,
+            "bad_weights": self.bad_weights,
+            "wait_ms_p50": pct(self.waits_ms, 50),
+            "wait_ms_p99": pct(self.waits_ms, 99),
+            "service_ms_p50": pct(self.service_ms, 50),
+            "service_ms_p99": pct(self.service_ms, 99),
+        }
+
+
+class BatchQueue:
+    """Timestamped requests from the queryable callback; ``next_batch`` applies the closing rule."""
+
+    def __init__(self, max_batch: int, max_wait_s: float) -> None:
+        self.max_batch, self.max_wait_s = max_batch, max_wait_s
+        self._queue: queue.Queue[Pending] = queue.Queue()
+
+    def put(self, query: Any) -> None:
+        """The zenoh callback: never blocks."""
+        self._queue.put_nowait(Pending(time.monotonic(), query))
+
+    def next_batch(self, poll_s: float = POLL_SECONDS) -> tuple[list[Pending], float]:
+        """Up to ``max_batch`` requests, closed ``max_wait_s`` after the first one arrived (or at once when
+        the batch is full); ([], 0) when none came within ``poll_s``. Also returns how long the first one waited
+        (ms)."""
+        try:
+            first = self._queue.get(timeout=poll_s)
+        except queue.Empty:
+            return [], 0.0
+        batch, deadline = [first], first.arrived + self.max_wait_s
+        while len(batch) < self.max_batch:
+            remaining = deadline - time.monotonic()
+            try:
+                batch.append(
+                    self._queue.get(timeout=remaining) if remaining > 0 else self._queue.get_nowait()
+                )
+            except queue.Empty:
+                break
+        return batch, (time.monotonic() - first.arrived) * 1e3
+
+
+class BatchedPolicy:
+    """The learner's greedy chain on the server's device, with the newest weights it was given."""
+
+    def __init__(self, cfg: Config, device: str | None = None) -> None:
+        self.policy = Policy(cfg, device=device or cfg.inference.device)
+        self.policy.nets.eval().requires_grad_(False)
+        self.version = 0
+        self.step = 0
+
+    @property
+    def arch(self) -> str:
+        return self.policy.arch
+
+    def apply(self, weights: Weights) -> bool:
+        """Load decoded weights when they are newer; ``ArchitectureMismatch`` for foreign ones."""
+        if weights.arch != self.arch:
+            raise ArchitectureMismatch(
+                f"weights (version {weights.version}) are for architecture {weights.arch!r}, this inference "
+                f"server's networks are {self.arch!r}: run it with the learner's model and env config"
+            )
+        if weights.version <= self.version:
+            return False
+        tensors = {k: torch.from_numpy(np.array(v)) for k, v in weights.tensors.items()}
+        try:
+            self.policy.load_weights(tensors)
+        except ValueError as exc:
+            raise ArchitectureMismatch(str(exc)) from exc
+        self.version, self.step = weights.version, weights.step
+        return True
+
+    def act(self, requests: list[ActRequest]) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Greedy actions (B, n) and Q-values of a batch of requests in one forward pass."""
+        # The action mask (agent.action_mask: objects) will come with the requests' observations here.
+        result = self.policy.act([r.obs for r in requests])
+        return result.actions, result.q_values
+
+
+class WeightsFeed:
+    """Receives and decodes weights off the serving thread; ``take`` hands over the newest decoded ones."""
+
+    def __init__(self, session: Any, keys: Keys) -> None:
+        self.session, self.keys = session, keys
+        self.sub = LatestSubscriber(session, keys.weights)
+        self.have_weights = threading.Event()
+        self.bad = 0
+        self._lock = threading.Lock()
+        self._newest: Weights | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="inference-weights", daemon=True)
+        self._thread.start()
+
+    def _decode(self, data: bytes) -> None:
+        try:
+            weights = decode_weights(data)
+        except WireError as exc:
+            self.bad += 1
+            log.error("inference: dropped a bad weights message: %s", exc)
+            return
+        with self._lock:
+            if self._newest is None or weights.version > self._newest.version:
+                self._newest = weights
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            data = self.sub.take()
+            if data is None and not self.have_weights.is_set():
+                data = query_once(self.session, self.keys.weights_latest, None, WEIGHTS_QUERY_TIMEOUT)
+            if data is not None:
+                self._decode(data)
+            self._stop.wait(0.05)
+
+    def take(self) -> Weights | None:
+        with self._lock:
+            weights, self._newest = self._newest, None
+        return weights
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=WEIGHTS_QUERY_TIMEOUT + 1.0)
+        self.sub.close()
+
+
+class InferenceServer:
+    """One inference server: ``run`` serves ``act/<id>`` until ``stop`` is set."""
+
+    def __init__(self, cfg: Config, server_id: str, device: str | None = None) -> None:
+        self.cfg, self.id = cfg, check_chunk(str(server_id), "inference server id")
+        self.keys = Keys(cfg.run.name)
+        self.spec = WireSpec.from_config(cfg)
+        self.policy = BatchedPolicy(cfg, device)
+        self.queue = BatchQueue(cfg.inference.max_batch, cfg.inference.max_wait_ms / 1e3)
+        self.counters = ServerCounters()
+        self.ready = threading.Event()  # set once the queryable and the token are declared
+
+    def serve(self, batch: list[Pending], wait_ms: float = 0.0) -> None:
+        """Answer one closed batch: refusals first, then one forward pass for the well-formed requests."""
+        good: list[tuple[Pending, ActRequest]] = []
+        for item in batch:
+            data = b"" if item.query.payload is None else item.query.payload.to_bytes()
+            try:
+                good.append((item, decode_act_request(data, self.spec)))
+            except WireError as exc:
+                self.counters.bad_requests += 1
+                log.warning("inference %s: refused a malformed request: %s", self.id, exc)
+                self._reply(item.query, encode_error(request_id_of(data), "bad_request", str(exc)))
+        if not good:
+            return
+        if self.policy.version == 0:
+            self.counters.no_weights += len(good)
+            for item, req in good:
+                self._reply(item.query, encode_error(req.request, "no_weights", "no weights yet; ask again"))
+            return
+        actions, qs = self.policy.act([req for _, req in good])
+        version, size, done = self.policy.version, len(good), []
+        self.counters.record_batch(size, wait_ms)
+        for i, (item, req) in enumerate(good):
+            q = [q[i] for q in qs] if req.q_values else None
+            self._reply(item.query, encode_act_reply(req.request, self.id, actions[i], version, size, q))
+            done.append((time.monotonic() - item.arrived) * 1e3)
+        self.counters.record_service(done)
+
+    @staticmethod
+    def _reply(query: Any, payload: bytes) -> None:
+        query.reply(query.key_expr, payload)
+        query.drop()
+
+    def _apply_weights(self, feed: WeightsFeed) -> None:
+        weights = feed.take()
+        if weights is None:
+            return
+        try:
+            if self.policy.apply(weights):
+                self.counters.weights_applied += 1
+                feed.have_weights.set()
+                log.debug("inference %s: weights version %d", self.id, weights.version)
+        except ArchitectureMismatch as exc:
+            self.counters.bad_weights += 1
+            log.error("inference %s: refused weights: %s", self.id, exc)
+
+    def run(self, stop: threading.Event, session: Any) -> dict[str, Any]:
+        """Serve until ``stop``; the caller owns ``session``. Returns the counters' summary."""
+        act = session.declare_queryable(self.keys.act(self.id), self.queue.put)
+        token = declare_alive(session, self.keys, "inference", self.id)
+        control = QueueSubscriber(session, self.keys.control)
+        stats = DataPublisher(session, self.keys.stats("inference", self.id), block=False)
+        feed = WeightsFeed(session, self.keys)
+        self.ready.set()
+        next_stats = time.monotonic() + STATS_SECONDS
+        try:
+            while not stop.is_set():
+                self._apply_weights(feed)
+                batch, wait_ms = self.queue.next_batch()
+                if batch:
+                    self.serve(batch, wait_ms)
+                self._handle_control(control, stop)
+                if time.monotonic() >= next_stats:
+                    next_stats = time.monotonic() + STATS_SECONDS
+                    stats.put(encode_stats("inference", self.id, self.stats()))
+        finally:
+            feed.close()
+            stats.close()
+            control.close()
+            token.undeclare()
+            act.undeclare()
+        return self.stats()
+
+    def stats(self) -> dict[str, Any]:
+        return self.counters.summary() | {
+            "policy_version": self.policy.version,
+            "device": str(self.policy.policy.device),
+        }
+
+    def _handle_control(self, control: QueueSubscriber, stop: threading.Event) -> None:
+        for _, data in control.drain(16):
+            try:
+                msg = decode_control(data)
+            except WireError as exc:
+                log.warning("inference %s: dropped a bad control message: %s", self.id, exc)
+                continue
+            if msg.command == "stop" and msg.target in ("*", "inference", f"inference/{self.id}"):
+                stop.set()
+
+
+def inference_main(argv: list[str] | None = None) -> int:
+    """``asrse3 inference --config C [--set K=V] [--id I] [--device D] [--threads N]``."""
+    import argparse
+    import json
+    import sys
+
+    from common.config import load_config
+    from common.transport import open_session
+
+    ap = argparse.ArgumentParser(
+        prog="asrse3 inference",
+        description="batched greedy-chain server for remote actors (docs/inference.md)",
+    )
+    ap.add_argument("--config", help="YAML run config (the learner's: same model and env)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    ap.add_argument("--id", default="0", help="server id, one key chunk (several servers: distinct ids)")
+    ap.add_argument("--device", choices=("auto", "cpu", "cuda"), help="default: inference.device")
+    ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    ap.add_argument("--json", action="store_true", help="end with one JSON summary line on stdout")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        cfg = load_config(args.config, args.set)
+        if args.threads > 0:
+            torch.set_num_threads(args.threads)
+        server = InferenceServer(cfg, args.id, args.device)
+    except ValueError as exc:
+        print(f"asrse3 inference: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    session = open_session(cfg.transport)
+    log.info(
+        "inference %s serving %s on %s (max_batch %d, max_wait %.1f ms)",
+        server.id,
+        server.keys.act(server.id),
+        server.policy.policy.device,
+        cfg.inference.max_batch,
+        cfg.inference.max_wait_ms,
+    )
+    try:
+        summary = server.run(stop, session)
+    finally:
+        session.close()
+    log.info("inference %s done: %s", server.id, json.dumps(summary))
+    if args.json:
+        print(json.dumps(summary), flush=True)
+    return 0

@@ -1,0 +1,346 @@
+"""Central batched inference: exact equality with the local chain, dynamic batching, refusals, failover.
+
+Real Zenoh sessions on loopback: a hub session of the test (it also answers ``weights/latest``), inference
+servers in threads or as ``asrse3 inference`` subprocesses, remote policies asking them.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+from conftest import block_scene, start_cli, tiny_config
+
+from actor.inference import BatchedPolicy, InferenceServer
+from actor.policy import ActorPolicy
+from actor.remote import InferenceUnavailable, RemotePolicy
+from common.act_wire import (
+    ActReply,
+    ActRequest,
+    ErrorReply,
+    decode_act_reply,
+    decode_act_request,
+    encode_act_request,
+)
+from common.config import Config, TransportConfig
+from common.transition import Observation, in_hand_channels
+from common.transport import open_session, query_once
+from common.wire import VERSION, WireSpec, encode_weights, pack_array
+from learner.agent import Agent
+
+pytestmark = pytest.mark.usefixtures("keep_torch_threads")
+
+
+def _observations(cfg: Config, n: int, seed: int = 0) -> list[Observation]:
+    rng = np.random.default_rng(seed)
+    c = in_hand_channels(cfg.env.action_space)
+    hm = block_scene(rng, n)
+    top = 0.05 if cfg.env.action_space == "xyt" else 20.0
+    return [
+        Observation(hm[i], rng.uniform(0, top, (c, 24, 24)).astype(np.float32), bool(i % 2)) for i in range(n)
+    ]
+
+
+def _weights(cfg: Config, version: int = 1, seed: int = 0) -> bytes:
+    torch.manual_seed(seed)
+    agent = Agent(cfg)
+    return encode_weights(version, 10 * version, agent.arch, agent.weights())
+
+
+@pytest.mark.parametrize("space", ["xyt", "6dof"])
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_batched_chain_returns_exactly_the_local_actions(space, precision):
+    cfg = tiny_config(f"env.action_space={space}", f"learner.precision={precision}", "inference.device=cpu")
+    message = _weights(cfg)
+    local = ActorPolicy(cfg, threads=None)
+    local.apply(message)
+    from common.wire import decode_weights
+
+    server = BatchedPolicy(cfg)
+    assert server.apply(decode_weights(message)) and server.version == 1
+    obs = _observations(cfg, 12)
+    actions, qs = server.act([ActRequest("a", i, o) for i, o in enumerate(obs)])
+    expected = np.concatenate([local.act(o).actions for o in obs])
+    assert actions.shape == (12, 3 if space == "xyt" else 6)
+    np.testing.assert_array_equal(actions, expected)  # every level: pixel, θ (and z, φ, ψ)
+    assert len(qs) == (2 if space == "xyt" else 5) and qs[0].shape == (12, 90, 90)
+    assert len({tuple(a) for a in actions}) > 1  # the observations really differ
+
+
+# -- an in-process server on a hub session --------------------------------------------------------------
+class Hub:
+    """The test's Zenoh session (others connect to it) answering ``weights/latest`` with ``self.weights``."""
+
+    def __init__(self, port: int, cfg: Config) -> None:
+        self.session = open_session(TransportConfig(listen=[f"tcp/127.0.0.1:{port}"], shared_memory=False))
+        self.weights: bytes | None = None
+        self._q = self.session.declare_queryable(f"asrse3/{cfg.run.name}/weights/latest", self._answer)
+
+    def _answer(self, query) -> None:  # noqa: ANN001 - zenoh.Query
+        if self.weights is not None:
+            query.reply(query.key_expr, self.weights)
+        query.drop()
+
+    def close(self) -> None:
+        self._q.undeclare()
+        self.session.close()
+
+
+def _cfg(port: int, *extra: str) -> Config:
+    return tiny_config(
+        "run.name=inference-test",
+        "inference.device=cpu",
+        "transport.shared_memory=false",
+        f"transport.connect=[tcp/127.0.0.1:{port}]",
+        *extra,
+    )
+
+
+class ServerThread:
+    def __init__(self, cfg: Config, server_id: str = "0") -> None:
+        self.server = InferenceServer(cfg, server_id)
+        self.session = open_session(cfg.transport)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self.server.run, args=(self.stop, self.session), daemon=True)
+        self.thread.start()
+        assert self.server.ready.wait(10)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(10)
+        self.session.close()
+
+
+@pytest.fixture
+def hub(port):
+    cfg = _cfg(port)
+    h = Hub(port, cfg)
+    yield h
+    h.close()
+
+
+def _ask(session, key: str, payload: bytes, spec: WireSpec, timeout: float = 5.0) -> ActReply | ErrorReply:
+    for _ in range(50):  # the first queries after a queryable appears find no route yet
+        data = query_once(session, key, payload, timeout)
+        if data is not None:
+            return decode_act_reply(data, spec)
+        time.sleep(0.1)
+    raise AssertionError(f"no reply on {key}")
+
+
+def _wait_weights(server: InferenceServer, version: int = 1) -> None:
+    deadline = time.monotonic() + 15
+    while server.policy.version < version:
+        assert time.monotonic() < deadline, "the server never applied the weights"
+        time.sleep(0.05)
+
+
+def test_dynamic_batching_counts_batches_and_bounds_the_lone_wait(hub, port):
+    cfg = _cfg(port, "inference.max_batch=4", "inference.max_wait_ms=400")
+    spec = WireSpec.from_config(cfg)
+    key = f"asrse3/{cfg.run.name}/act/0"
+    srv = ServerThread(cfg)
+    try:
+        obs = _observations(cfg, 6)
+        first = _ask(hub.session, key, encode_act_request("t", 1, obs[0]), spec)
+        assert isinstance(first, ErrorReply) and first.code == "no_weights"
+        hub.weights = _weights(cfg)
+        _wait_weights(srv.server)
+        lone = _ask(hub.session, key, encode_act_request("t", 2, obs[0]), spec)
+        assert isinstance(lone, ActReply) and lone.batch == 1 and lone.request == 2
+        assert 400 <= srv.server.counters.waits_ms[-1] <= 400 + 150  # closed by max_wait_ms, not later
+
+        before = srv.server.counters.batches
+        replies: dict[int, ActReply] = {}
+
+        def ask(i: int) -> None:
+            replies[i] = _ask(hub.session, key, encode_act_request(f"a{i}", 100 + i, obs[i]), spec)
+
+        threads = [threading.Thread(target=ask, args=(i,)) for i in range(6)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(20)
+        assert sorted(r.request for r in replies.values()) == list(range(100, 106))
+        assert srv.server.counters.batches - before == 2  # 6 concurrent requests: batches of 4 and 2
+        assert sorted(r.batch for r in replies.values()) == [2, 2, 4, 4, 4, 4]
+        sizes, waits = srv.server.counters.batch_sizes[-2:], srv.server.counters.waits_ms[-2:]
+        assert waits[sizes.index(4)] < 400  # the full batch closed at max_batch, before max_wait_ms
+        local = ActorPolicy(cfg, threads=None)
+        local.apply(hub.weights)
+        for i, r in replies.items():
+            np.testing.assert_array_equal(r.action, local.act(obs[i]).actions[0])
+            assert r.policy_version == 1 and r.server == "0" and r.q_values is None
+    finally:
+        srv.close()
+
+
+def test_malformed_requests_get_error_replies_and_cost_no_good_request(hub, port):
+    cfg = _cfg(port, "inference.max_batch=8", "inference.max_wait_ms=300")
+    spec = WireSpec.from_config(cfg)
+    key = f"asrse3/{cfg.run.name}/act/0"
+    hub.weights = _weights(cfg)
+    srv = ServerThread(cfg)
+    try:
+        _wait_weights(srv.server)
+        good = _observations(cfg, 1)[0]
+        nan = Observation(np.full((90, 90), np.nan, np.float32), good.in_hand, False)
+        mm = Observation(good.heightmap * 1000.0, good.in_hand, False)
+        wrong = msgpack.packb(
+            {
+                "v": VERSION,
+                "kind": "act_request",
+                "actor": "x",
+                "request": 7,
+                "obs": {"heightmap": pack_array(np.zeros((64, 64), np.float32)), "in_hand": 0, "holding": False},
+            }
+        )
+        bad = {
+            "garbage": (b"\x00\xffnot msgpack", "msgpack"),
+            "nan": (encode_act_request("x", 3, nan), "NaN"),
+            "mm": (encode_act_request("x", 4, mm), "millimetres"),
+            "shape": (wrong, "shape"),
+        }
+        out: dict[str, ActReply | ErrorReply] = {}
+
+        def ask(name: str, payload: bytes) -> None:
+            out[name] = _ask(hub.session, key, payload, spec)
+
+        jobs = {name: payload for name, (payload, _) in bad.items()} | {
+            "good": encode_act_request("x", 9, good)
+        }
+        threads = [threading.Thread(target=ask, args=item) for item in jobs.items()]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(20)
+        for name, (_, words) in bad.items():
+            assert isinstance(out[name], ErrorReply) and out[name].code == "bad_request", name
+            assert words in out[name].reason, (name, out[name].reason)
+        assert out["shape"].request == 7 and out["garbage"].request == -1
+        assert isinstance(out["good"], ActReply) and out["good"].request == 9
+        assert srv.server.counters.bad_requests == 4
+        with_q = _ask(hub.session, key, encode_act_request("x", 10, good, q_values=True), spec)
+        assert [q.shape for q in with_q.q_values] == [(90, 90), (8,)]
+        assert tuple(with_q.action[:2]) == np.unravel_index(with_q.q_values[0].argmax(), (90, 90))
+    finally:
+        srv.close()
+
+
+def test_request_decoder_names_the_field():
+    spec = WireSpec.from_config(tiny_config())
+    obs = Observation(np.zeros((90, 90), np.float32), np.zeros((1, 24, 24), np.float32), False)
+    req = decode_act_request(encode_act_request("a", 5, obs), spec)
+    assert req.request == 5 and req.obs.heightmap.dtype == np.float32
+    with pytest.raises(ValueError, match="obs.in_hand"):
+        decode_act_request(
+            encode_act_request("a", 5, Observation(obs.heightmap, np.zeros((3, 24, 24)), False)), spec
+        )
+    with pytest.raises(ValueError, match="actor"):
+        decode_act_request(encode_act_request("a", 5, obs).replace(b"\xa1a", b"\xa3a/b"), spec)
+
+
+def test_remote_epsilon_stays_on_the_actor_and_matches_local(hub, port):
+    cfg = _cfg(port, "inference.max_wait_ms=1")
+    hub.weights = _weights(cfg, version=2)
+    srv = ServerThread(cfg)
+    session = open_session(cfg.transport)
+    remote = RemotePolicy(session, cfg, "3", start_timeout=30)
+    local = ActorPolicy(cfg, threads=None)
+    local.apply(hub.weights)
+    try:
+        obs = _observations(cfg, 10, seed=5)
+        rng_remote, rng_local = np.random.default_rng(11), np.random.default_rng(11)
+        steps = [remote.act(o, 0.5, rng_remote) for o in obs]
+        expected = [local.act(o, 0.5, rng_local) for o in obs]
+        for step, exp in zip(steps, expected, strict=True):
+            np.testing.assert_array_equal(step.action, exp.actions[0])
+            assert step.explored == bool(exp.explored[0])
+        explored = sum(s.explored for s in steps)
+        assert 0 < explored < len(obs)
+        assert srv.server.counters.requests == len(obs) - explored  # explored steps asked no server
+        # a greedy step carries the server's version, an explored one the newest version seen so far
+        seen = np.maximum.accumulate([0 if s.explored else 2 for s in steps])
+        assert [s.policy_version for s in steps] == list(seen)
+    finally:
+        remote.close()
+        session.close()
+        srv.close()
+
+
+def test_a_hung_server_is_retried_then_the_request_fails(hub, port):
+    """A server that is alive but never answers: the policy retries ``inference.retries`` times, then raises
+    ``InferenceUnavailable`` (the actor drops the episode) instead of returning any action."""
+    cfg = _cfg(port, "inference.timeout_s=0.3", "inference.retries=2")
+    held = []
+    hung = hub.session.declare_queryable(f"asrse3/{cfg.run.name}/act/hung", held.append)
+    token = hub.session.liveliness().declare_token(f"asrse3/{cfg.run.name}/alive/inference/hung")
+    session = open_session(cfg.transport)
+    remote = RemotePolicy(session, cfg, "1")
+    try:
+        deadline = time.monotonic() + 10
+        while remote.servers.alive != ["hung"]:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        t0 = time.monotonic()
+        with pytest.raises(InferenceUnavailable, match="after 3 tries"):
+            remote.act(_observations(cfg, 1)[0])
+        assert 0.9 <= time.monotonic() - t0 < 5
+        assert remote.counters["retries"] == 2 and remote.counters["unavailable"] == 1
+    finally:
+        remote.close()
+        session.close()
+        token.undeclare()
+        hung.undeclare()
+
+
+@pytest.mark.slow
+def test_remote_policy_fails_over_when_its_server_is_killed(hub, port):
+    """Two ``asrse3 inference`` processes; the one a remote policy uses is SIGKILLed mid-run: the policy
+    carries on with the other one and every action still equals the local chain's; with none left it raises
+    ``InferenceUnavailable`` after its retries instead of guessing."""
+    cfg = _cfg(port, "inference.timeout_s=1.0", "inference.retries=2", "inference.max_wait_ms=2")
+    hub.weights = _weights(cfg, version=4)
+    sets = ["--set", "run.name=inference-test", "--set", "transport.shared_memory=false"]
+    sets += ["--set", f"transport.connect=[tcp/127.0.0.1:{port}]", "--set", "model.width=0.125"]
+    procs = {sid: start_cli("inference", "--id", sid, "--device", "cpu", *sets) for sid in ("a", "b")}
+    session = open_session(cfg.transport)
+    remote = RemotePolicy(session, cfg, "7", start_timeout=60)
+    local = ActorPolicy(cfg, threads=None)
+    local.apply(hub.weights)
+    try:
+        deadline = time.monotonic() + 60
+        while len(remote.servers.alive) < 2:
+            assert time.monotonic() < deadline, "the inference servers did not come up"
+            time.sleep(0.2)
+        obs = _observations(cfg, 8, seed=3)
+        used = []
+        for i, o in enumerate(obs):
+            if i == 3:
+                procs[used[-1]].send_signal(signal.SIGKILL)
+                procs[used[-1]].wait(10)
+            step = remote.act(o)
+            used.append(step.server)
+            assert step.policy_version == 4 and not step.explored
+            np.testing.assert_array_equal(step.action, local.act(o).actions[0])
+        assert used[0] == used[2] and used[3] != used[2] and len(set(used[3:])) == 1
+        survivor = used[-1]
+        procs[survivor].send_signal(signal.SIGKILL)
+        procs[survivor].wait(10)
+        remote.start_timeout = 3.0
+        t0 = time.monotonic()
+        with pytest.raises(InferenceUnavailable):
+            remote.act(obs[0])
+        assert time.monotonic() - t0 < 15
+    finally:
+        remote.close()
+        session.close()
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+            p.communicate(timeout=10)
