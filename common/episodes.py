@@ -10,7 +10,7 @@ count twice. A torn last line (a crash mid-write) is cut when the file is opened
     log = EpisodeLog(path)                 # reads the keys already there, cuts a torn tail
     log.append([record, ...]); log.sync()  # before the replay acknowledges the episode's last transition
     rows = read_episodes(path)             # columns as numpy arrays, in file order
-    curve = success_curve(rows["success"], window=1000)
+    curve = success_curve(rows, window=1000)
 """
 
 from __future__ import annotations
@@ -157,13 +157,26 @@ def moving_average(values: np.ndarray, window: int) -> np.ndarray:
     return (c[idx] - c[lo]) / (idx - lo)
 
 
-def success_curve(success: np.ndarray, window: int = 1000, points: int = 500) -> list[dict[str, float]]:
-    """The paper's curve: success averaged over the last ``window`` self-play episodes, against episodes.
+def success_curve(
+    rows: dict[str, np.ndarray], window: int = 1000, points: int = 500
+) -> list[dict[str, float]]:
+    """The paper's curve from ``read_episodes`` columns: success averaged over the last ``window`` self-play
+    episodes, against episodes.
 
-    At most ``points`` evenly spaced points (the last episode always included), each
-    ``{"episodes": n, "success_rate": mean of episodes max(0, n − window) .. n}``."""
-    avg = moving_average(success, window)
+    At most ``points`` evenly spaced points (the last episode always included), each ``{"episodes": n,
+    "success_rate": mean over episodes max(0, n − window) .. n, "policy_version", "learner_step"}`` (the
+    last two of episode n)."""
+    avg = moving_average(rows["success"], window)
     if len(avg) == 0:
         return []
     at = np.unique(np.linspace(1, len(avg), num=min(points, len(avg))).round().astype(np.int64))
-    return [{"episodes": int(n), "success_rate": round(float(avg[n - 1]), 4)} for n in at]
+    version, step = rows["policy_version"], rows["learner_step"]
+    return [
+        {
+            "episodes": int(n),
+            "success_rate": round(float(avg[n - 1]), 4),
+            "policy_version": int(version[n - 1]),
+            "learner_step": int(step[n - 1]),
+        }
+        for n in at
+    ]

@@ -29,6 +29,11 @@ def test_append_continue_and_skip_duplicates(tmp_path):
     assert rows["learner_step"].tolist() == [120] * 4 and rows["reward"].dtype == np.float64
 
 
+def test_empty_file_reads_as_no_episodes(tmp_path):
+    EpisodeLog(tmp_path / "none.csv").close()
+    assert len(read_episodes(tmp_path / "none.csv")["success"]) == 0
+
+
 def test_torn_tail_is_cut_and_bad_files_are_named(tmp_path):
     path = tmp_path / "episodes.csv"
     log = EpisodeLog(path)
@@ -64,9 +69,10 @@ def test_success_curve_over_1000_episodes_from_the_records(tmp_path):
     # 1500 failures, then 1500 successes: the 1000-window average reaches 1 only 1000 episodes after the switch
     log.append([rec("0", 0, i, success=i >= 1500) for i in range(3000)])
     log.close()
-    curve = success_curve(read_episodes(path)["success"], window=1000, points=301)
+    curve = success_curve(read_episodes(path), window=1000, points=301)
     by_n = {p["episodes"]: p["success_rate"] for p in curve}
-    assert curve[-1] == {"episodes": 3000, "success_rate": 1.0}
+    assert curve[-1] == {"episodes": 3000, "success_rate": 1.0, "policy_version": 3, "learner_step": 120}
     assert by_n[1500] == 0.0 and by_n[2000] == pytest.approx(0.5) and by_n[2500] == 1.0
     assert len(curve) <= 301 and curve[0]["episodes"] == 1
-    assert success_curve(np.array([], dtype=bool)) == []
+    EpisodeLog(tmp_path / "none.csv").close()
+    assert success_curve(read_episodes(tmp_path / "none.csv")) == []
