@@ -7,7 +7,9 @@ sessions with each user's credentials: what the access-control table forbids mus
 from __future__ import annotations
 
 import json
+import shutil
 import stat
+import subprocess
 import time
 import types
 from pathlib import Path
@@ -28,6 +30,7 @@ from common.security import (
     credentials,
     grants,
     router_config,
+    router_config_json5,
 )
 
 RUN = "sec"
@@ -166,6 +169,33 @@ def test_certs_files_permissions_and_chain(secrets_dir):
     conf = json.loads((out / "router.json5").read_text().split("\n", 1)[1])
     assert conf["transport"]["link"]["protocols"] == ["tls"]
     assert conf["access_control"]["default_permission"] == "deny"
+
+
+def test_router_template_is_generated_and_openssl_recipe_works(tmp_path, monkeypatch):
+    from conftest import ROOT
+
+    template = ROOT / "deploy/secure/router.json5"
+    want = router_config_json5(Path("SECRETS_DIR"), "*", ["0", "1"], "tls/0.0.0.0:7447")
+    assert template.read_text() == want, (
+        "deploy/secure/router.json5 is stale: regenerate it (docs/security.md)"
+    )
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is missing")
+    out = tmp_path / "ossl"
+    subprocess.run(
+        ["bash", str(ROOT / "deploy/secure/make_certs.sh"), str(out), "localhost,127.0.0.1"], check=True
+    )
+    port = free_port()
+    conf = zenoh.Config.from_file(str(out / "router.json5"))
+    conf.insert_json5("listen/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
+    router = zenoh.open(conf)
+    try:
+        _client(out, port, "actor-1").close()
+        monkeypatch.setenv(ENV_PASSWORD, "wrong")
+        with pytest.raises(zenoh.ZError):
+            _client(out, port, "actor-1").close()
+    finally:
+        router.close()
 
 
 def _client(out: Path, port: int, user: str | None, **over) -> zenoh.Session:
