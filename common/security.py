@@ -228,7 +228,8 @@ def _existing(path: Path, what: str) -> str:
 def apply_client_security(conf: Any, transport_cfg: Any) -> None:
     """Add TLS (CA, own certificate and key) and user/password to ``conf``, a role's ``zenoh.Config``.
 
-    The secure profile is client mode over ``tls/`` endpoints only; anything else is an error."""
+    The secure profile is client mode over ``tls/`` endpoints only, shared memory off; anything else is an
+    error."""
     sec = transport_cfg.security
     if transport_cfg.mode != "client":
         raise SecurityError(
@@ -250,3 +251,6 @@ def apply_client_security(conf: Any, transport_cfg: Any) -> None:
     conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
     conf.insert_json5("transport/link/tls", json.dumps(tls))
     conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
+    conf.insert_json5(
+        "transport/shared_memory/enabled", "false"
+    )  # it would bypass TLS between local processes

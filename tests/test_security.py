@@ -198,6 +198,20 @@ def test_router_template_is_generated_and_openssl_recipe_works(tmp_path, monkeyp
         router.close()
 
 
+def test_client_config_has_tls_mtls_credentials_and_no_shared_memory(secrets_dir):
+    out, port = secrets_dir
+    cfg = load_config(None, ["transport.mode=client", f"transport.connect=[tls/localhost:{port}]"])
+    cfg.transport.security.enabled, cfg.transport.security.dir = True, str(out)
+    cfg.transport.security.user = "actor-1"
+    conf = zenoh.Config()
+    apply_client_security(conf, cfg.transport)
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    assert tls["connect_certificate"] == str(out / "actor-1.pem") and tls["enable_mtls"] is True
+    assert json.loads(conf.get_json("transport/link/protocols")) == ["tls"]
+    assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == "actor-1"
+    assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
+
+
 def _client(out: Path, port: int, user: str | None, **over) -> zenoh.Session:
     conf = zenoh.Config()
     endpoint = over.get("endpoint", f"tls/localhost:{port}")
