@@ -16,16 +16,17 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import time
+from multiprocessing.queues import Queue
+from multiprocessing.synchronize import Event
 
 import numpy as np
 from report import print_machine, write_json
 
+from common.config import TransportConfig
 from common.supervisor import free_port
 
 
-def _transport(shm: bool, listen: str = "", connect: str = ""):  # noqa: ANN202 - TransportConfig
-    from common.config import TransportConfig
-
+def _transport(shm: bool, listen: str = "", connect: str = "") -> TransportConfig:
     return TransportConfig(
         listen=[listen] if listen else [],
         connect=[connect] if connect else [],
@@ -38,7 +39,7 @@ def _overrides(size: str) -> list[str]:
     return [f"model.size={size}", "learner.device=cpu", "run.name=bench-broadcast"]
 
 
-def _actor(size: str, shm: bool, endpoint: str, repeats: int, ready, out) -> None:  # noqa: ANN001
+def _actor(size: str, shm: bool, endpoint: str, repeats: int, ready: Event, out: Queue) -> None:
     """The receiving actor: apply every version it sees until the last, report (version, taken, applied)."""
     from actor.policy import ActorPolicy
     from common.config import load_config

@@ -23,7 +23,7 @@ from report import OUT, print_machine, write_json
 from torch.utils.flop_counter import FlopCounterMode
 
 from common.actions import grid_from_config
-from common.config import load_config
+from common.config import Config, load_config
 from common.transition import TransitionBatch, in_hand_channels
 from learner.agent import Agent
 from learner.networks import parameter_count
@@ -33,7 +33,7 @@ REPRS = ("asrse3-xyt", "asrse3-6dof", "fcn-xyt")
 SIZES = ("paper", "compact")
 
 
-def synthetic_batch(cfg, b: int, rng: np.random.Generator) -> TransitionBatch:  # noqa: ANN001
+def synthetic_batch(cfg: Config, b: int, rng: np.random.Generator) -> TransitionBatch:
     """Heightmaps with a few blocks, random grid actions, half expert; enough to exercise every code path."""
     grid = grid_from_config(cfg.env)
     c = in_hand_channels(cfg.env.action_space)

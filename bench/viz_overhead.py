@@ -21,8 +21,10 @@ import numpy as np
 import torch
 from report import print_machine, write_json
 
+from common.config import Config
 
-def run_mode(cfg, steps: int, every: int, rrd: Path | None, seed: int) -> dict:  # noqa: ANN001
+
+def run_mode(cfg: Config, steps: int, every: int, rrd: Path | None, seed: int) -> dict:
     from actor.env.env import make
     from actor.policy import ActorPolicy
     from common.viz import Viz

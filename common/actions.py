@@ -8,8 +8,12 @@ its centre, x = x_min + (i + 0.5)·res (rows = x, columns = y), one convention e
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from common.config import EnvConfig
 
 ACTION_SPACES = ("xyt", "6dof")
 FIELDS = {"xyt": ("px", "py", "theta"), "6dof": ("px", "py", "theta", "z", "phi", "psi")}
@@ -158,7 +162,7 @@ class ActionGrid:
         return flat // self.size, flat % self.size
 
 
-def grid_from_config(env_cfg) -> ActionGrid:  # noqa: ANN001 - EnvConfig, kept import-free
+def grid_from_config(env_cfg: EnvConfig) -> ActionGrid:
     """The action grid a run uses, derived from its ``env`` config section."""
     return ActionGrid(
         action_space=env_cfg.action_space,

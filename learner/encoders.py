@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from common.actions import ActionGrid
-from common.geometry import CROP, HALF, ROUND_BIAS
+from common.geometry import CROP, HALF, ROUND_BIAS, hole_rule
 
 
 def crop(hm: torch.Tensor, px: torch.Tensor, py: torch.Tensor) -> torch.Tensor:
@@ -77,14 +77,7 @@ def _voxel_offsets(device: torch.device) -> torch.Tensor:
 
 def fill_holes(vox: torch.Tensor) -> torch.Tensor:
     """A voxel turns on when ≥ 4 of the 2×2×2 block starting at it are on; vox (B, 24, 24, 24) bool."""
-    p = F.pad(vox.to(torch.int8), (0, 1, 0, 1, 0, 1))
-    count = sum(
-        p[:, di : di + CROP, dj : dj + CROP, dk : dk + CROP]
-        for di in (0, 1)
-        for dj in (0, 1)
-        for dk in (0, 1)
-    )
-    return vox | (count >= 4)
+    return hole_rule(vox, F.pad(vox.to(torch.int8), (0, 1, 0, 1, 0, 1)))
 
 
 def projection(

@@ -13,6 +13,8 @@ from collections.abc import Callable
 import torch
 import torch.nn.functional as F
 
+from common.config import AgentConfig
+
 ImitationLoss = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
@@ -115,7 +117,7 @@ def one_step_targets(
     return [m.float() for m in next_level_max] + [bootstrap(reward, done, q1_next_max, gamma)]
 
 
-def imitation_loss(agent_cfg, level: int) -> ImitationLoss | None:  # noqa: ANN001 - AgentConfig
+def imitation_loss(agent_cfg: AgentConfig, level: int) -> ImitationLoss | None:
     """The configured imitation term of one level (1-based) for ``agent.algorithm``; None for DQN.
 
     ADET uses β = ``adet_beta_q1`` on q1 (and the FCN) and ``adet_beta_rest`` on q2..q5."""
@@ -136,7 +138,7 @@ def imitation_loss(agent_cfg, level: int) -> ImitationLoss | None:  # noqa: ANN0
     raise ValueError(f"agent.algorithm {algo!r} is not one of sdqfd, dqfd, adet, dqn, bc")
 
 
-def imitation_weight(agent_cfg) -> float:  # noqa: ANN001 - AgentConfig
+def imitation_weight(agent_cfg: AgentConfig) -> float:
     """w in L = L_TD + w·Σ_i L_margin,i: margin_weight (SDQfD, DQfD), adet_weight (ADET), 1 (BC), 0 (DQN)."""
     return {
         "sdqfd": agent_cfg.margin_weight,

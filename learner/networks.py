@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from common.actions import grid_from_config
+from common.config import Config
 from common.transition import in_hand_channels
 
 PAD_SIZE = 128  # the heightmap is zero-padded to 128×128 before q1 (paper appendix A)
@@ -45,7 +46,7 @@ class NetSpec:
         return (1,) if self.action_space == "xyt" else (1, 1, 3, 3)
 
 
-def net_spec(cfg) -> NetSpec:  # noqa: ANN001 - common.config.Config
+def net_spec(cfg: Config) -> NetSpec:
     grid = grid_from_config(cfg.env)
     levels = grid.levels
     if cfg.model.architecture == "fcn":
@@ -68,7 +69,7 @@ def net_spec(cfg) -> NetSpec:  # noqa: ANN001 - common.config.Config
     )
 
 
-def arch_hash(cfg) -> str:  # noqa: ANN001 - common.config.Config
+def arch_hash(cfg: Config) -> str:
     """A stable 16-hex-digit hash of the network config (architecture, size, width, action space, C_h)."""
     blob = json.dumps(asdict(net_spec(cfg)), sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
@@ -284,7 +285,7 @@ class QNetworks(nn.Module):
         return self.nets[level - 1](image, embedding)
 
 
-def build_networks(cfg) -> QNetworks:  # noqa: ANN001 - common.config.Config
+def build_networks(cfg: Config) -> QNetworks:
     """The networks a run config describes, freshly initialised (Xavier-normal convolutions)."""
     return QNetworks(net_spec(cfg))
 

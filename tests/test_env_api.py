@@ -8,6 +8,7 @@ import pytest
 from actor.env import TASK_NAMES, BlockEnv, make, tasks
 from actor.env.objects import grasp_yaw
 from common.actions import Pose
+from common.transition import Observation
 
 
 @pytest.fixture
@@ -127,7 +128,7 @@ def test_same_seed_same_observations():
 
 @pytest.mark.parametrize("task", ["h3", "ramp-h2"])
 def test_restart_equals_a_fresh_env(task):
-    def run(e):  # noqa: ANN001, ANN202
+    def run(e: BlockEnv) -> list[Observation]:
         obs = [e.reset()]
         for i in (2, 0):
             obs.append(e.step(_pick_action(e, i) if e.holding is None else _place_on_action(e, i))[0])

@@ -14,15 +14,18 @@ import numpy as np
 import pytest
 from conftest import ROOT, cli_command
 
-from actor.env import make
-from actor.env.expert import expert_episode, separated
+from actor.env import BlockEnv, make
+from actor.env.expert import Deconstruction, expert_episode, separated
 from actor.expert_gen import generate
 from common.config import Config, ExpertConfig
 from common.dataset import read_dataset, scan_dataset
 from common.geometry import projection, rotated_crop
+from common.transition import TransitionBatch
 
 
-def _valid_episode(task: str, action_space: str = "xyt", seed: int = 0, tries: int = 5):  # noqa: ANN202
+def _valid_episode(
+    task: str, action_space: str = "xyt", seed: int = 0, tries: int = 5
+) -> tuple[BlockEnv, TransitionBatch, Deconstruction]:
     cfg = ExpertConfig()
     for k in range(tries):
         env = make(task, action_space, seed=seed + k)

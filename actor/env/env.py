@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 import pybullet as p
+from numpy.typing import ArrayLike
 
 from actor.env import tasks
 from actor.env.gripper import Gripper
@@ -119,7 +120,7 @@ class BlockEnv:
         self.gripper.restore_grasp(grasp)
 
     # -- stepping -----------------------------------------------------------------------------------
-    def step(self, action, primitive: str | None = None) -> tuple[Observation, float, bool, dict]:  # noqa: ANN001
+    def step(self, action: ArrayLike, primitive: str | None = None) -> tuple[Observation, float, bool, dict]:
         """Execute one action (grid indices). ``primitive`` defaults to the one g selects; naming the other
         one makes the step a no-op that still counts against the step budget."""
         if self._obs is None:
@@ -180,7 +181,7 @@ class BlockEnv:
             hm = hm + self.cfg.perlin_noise * perlin(hm.shape[0], NOISE_CELLS, self.rng)
         return hm
 
-    def in_hand_image(self, heightmap: np.ndarray, action) -> np.ndarray:  # noqa: ANN001
+    def in_hand_image(self, heightmap: np.ndarray, action: ArrayLike) -> np.ndarray:
         """(C, 24, 24) image of what a PICK at ``action`` grasps, from ``heightmap``: the θ-rotated crop in
         x-y-θ, the voxel projections at the full pose in 6-DOF (common.geometry)."""
         a = self.grid.validate(action)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 import pybullet as p
+from numpy.typing import ArrayLike
 
 from actor.env.objects import SimObject
 from actor.env.world import World
@@ -108,7 +109,7 @@ class Gripper:
         return FINGER_HALF[2] * 2 - FINGER_TIP + PALM_HALF[2]
 
     # -- low-level motions --------------------------------------------------------------------------
-    def _set_target(self, pos, quat) -> None:  # noqa: ANN001
+    def _set_target(self, pos: ArrayLike, quat: ArrayLike) -> None:
         p.changeConstraint(
             self._anchor,
             jointChildPivot=list(pos),
@@ -131,7 +132,7 @@ class Gripper:
         states = p.getJointStates(self.body, [0, 1], physicsClientId=self.client)
         return np.array([s[0] for s in states])
 
-    def teleport(self, pos, quat) -> None:  # noqa: ANN001
+    def teleport(self, pos: ArrayLike, quat: ArrayLike) -> None:
         """Kinematic free-space move; a held object keeps its pose relative to the gripper."""
         c = self.client
         p.resetBasePositionAndOrientation(self.body, list(pos), list(quat), physicsClientId=c)
@@ -160,8 +161,14 @@ class Gripper:
         skip = exclude | set(bodies)
         return any(pt[2] not in skip for b in bodies for pt in p.getContactPoints(bodyA=b, physicsClientId=c))
 
-    def _move(  # noqa: ANN001
-        self, start: np.ndarray, goal: np.ndarray, quat, steps: int, stop_on_contact: bool, lift: bool = False
+    def _move(
+        self,
+        start: np.ndarray,
+        goal: np.ndarray,
+        quat: ArrayLike,
+        steps: int,
+        stop_on_contact: bool,
+        lift: bool = False,
     ) -> int:
         """Simulated straight move of the tool point, decelerating to the goal (accelerating from the
         start for a ``lift``); returns the steps taken (early on contact)."""

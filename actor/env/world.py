@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pybullet as p
+from numpy.typing import ArrayLike
 
 from common.config import EnvConfig
 
@@ -85,8 +86,13 @@ class World:
         self._persistent.add(body)
 
     def add_static_box(
-        self, half_extents, pos, quat=(0.0, 0.0, 0.0, 1.0), friction: float | None = None, color=None
-    ) -> int:  # noqa: ANN001
+        self,
+        half_extents: ArrayLike,
+        pos: ArrayLike,
+        quat: ArrayLike = (0.0, 0.0, 0.0, 1.0),
+        friction: float | None = None,
+        color: ArrayLike | None = None,
+    ) -> int:
         """A fixed box (ramp board); removed with the objects by ``remove_all_objects``."""
         c = self.client
         shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(half_extents), physicsClientId=c)
