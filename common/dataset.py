@@ -16,44 +16,48 @@ heights; exact for the 6-DOF voxel counts), else as float32; they always read ba
 
 from __future__ import annotations
 
+import mmap
 import os
-import struct
-import zlib
 from collections.abc import Iterator
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import msgpack
 import numpy as np
-import zstandard
 
+from common import compression
 from common.errors import Asrse3Error
-from common.transition import TransitionBatch, in_hand_channels
+from common.framing import Damage, FramingError, Preamble, RecordFormat, scan_records
+from common.schema import (
+    FLOAT16_TOLERANCE,
+    Field,
+    TransitionSchema,
+    WireSpec,
+    half_if_close,
+    in_hand_channels,
+)
+from common.transition import TransitionBatch
+from common.wire import WireError, unpack_array
+
+__all__ = [
+    "FLOAT16_TOLERANCE",
+    "DatasetError",
+    "DatasetWriter",
+    "iter_dataset",
+    "read_dataset",
+    "scan_dataset",
+]
 
 MAGIC = b"ASRSE3DS"
 CHUNK_MAGIC = b"CHNK"
 FORMAT_VERSION = 1
-FLOAT16_TOLERANCE = 1e-4  # metres: the largest round-trip error allowed when storing images as float16
 ZSTD_LEVEL = 3
-
-_PREAMBLE = struct.Struct("<8sIII")  # magic, version, header length, header crc32
-_CHUNK_HEAD = struct.Struct("<4sII")  # chunk magic, payload length, payload crc32
-_IMAGE_FIELDS = ("heightmap", "in_hand", "next_heightmap", "next_in_hand")
-_DTYPES = {
-    "heightmap": np.float32,
-    "in_hand": np.float32,
-    "holding": np.bool_,
-    "action": np.int64,
-    "reward": np.float32,
-    "done": np.bool_,
-    "next_heightmap": np.float32,
-    "next_in_hand": np.float32,
-    "next_holding": np.bool_,
-    "step_left": np.int64,
-    "expert": np.bool_,
-}
+MAX_CHUNK_BYTES = 1 << 31  # a chunk's payload may inflate to at most this
+PREAMBLE = Preamble(MAGIC, FORMAT_VERSION, "an expert dataset")
+CHUNKS = RecordFormat(CHUNK_MAGIC, typed=False, max_length=MAX_CHUNK_BYTES)
 _REQUIRED_HEADER = ("task", "action_space")
+_INT16_SIZES = 1 << 15  # the header does not record the action grid: indices are bounded by the int16 store
 
 
 class DatasetError(Asrse3Error, ValueError):
@@ -100,6 +104,17 @@ def make_header(
     }
 
 
+def header_spec(header: dict[str, Any]) -> WireSpec:
+    """The spec a header implies: its image sizes; action indices bounded by the replay's int16 store (the
+    header does not record the grid, so readers that know their run pass its ``WireSpec`` instead)."""
+    return WireSpec(
+        action_space=header["action_space"],
+        heightmap_size=int(header["heightmap_size"]),
+        in_hand_channels=int(header["in_hand_channels"]),
+        action_sizes=(_INT16_SIZES,) * int(header["action_dims"]),
+    )
+
+
 def _complete_header(header: dict[str, Any], path: Path) -> dict[str, Any]:
     for key in _REQUIRED_HEADER:
         if key not in header:
@@ -115,63 +130,44 @@ def _complete_header(header: dict[str, Any], path: Path) -> dict[str, Any]:
     return full
 
 
+def _schema(header: dict[str, Any], spec: WireSpec | None, path: Path) -> TransitionSchema:
+    """The schema to read or write ``path`` with: ``spec``'s, which must match the header's sizes."""
+    implied = header_spec(header)
+    if spec is None:
+        return implied.schema
+    for key in ("action_space", "heightmap_size", "in_hand_channels"):
+        if getattr(spec, key) != getattr(implied, key):
+            raise DatasetError(
+                f"'{path}': {key} is {getattr(implied, key)!r}, this run needs {getattr(spec, key)!r}"
+            )
+    if len(spec.action_sizes) != len(implied.action_sizes):
+        raise DatasetError(
+            f"'{path}': {len(implied.action_sizes)} action indices, this run needs {len(spec.action_sizes)}"
+        )
+    return spec.schema
+
+
 # -- arrays -----------------------------------------------------------------------------------------
-def _encode_array(name: str, arr: np.ndarray) -> list[Any]:
-    arr = np.ascontiguousarray(arr, dtype=_DTYPES[name])
-    if name in _IMAGE_FIELDS:
-        half = arr.astype(np.float16)
-        error = np.abs(half.astype(np.float32) - arr)
-        if arr.size == 0 or (np.all(np.isfinite(half)) and float(error.max()) < FLOAT16_TOLERANCE):
-            arr = half
+def _encode_array(f: Field, arr: np.ndarray) -> list[Any]:
+    arr = np.ascontiguousarray(arr, dtype=f.dtype)
+    if f.image:
+        arr = half_if_close(arr)
     arr = arr.astype(arr.dtype.newbyteorder("<"), copy=False)
     return [arr.dtype.str, list(arr.shape), arr.tobytes()]
 
 
-def _decode_array(name: str, item: Any, where: str) -> np.ndarray:
+def _decode_array(f: Field, name: str, item: Any, rows: int, where: str) -> np.ndarray:
     try:
-        dtype, shape, raw = item
-        arr = np.frombuffer(raw, dtype=np.dtype(dtype)).reshape(shape)
-    except (TypeError, ValueError) as exc:
-        raise DatasetError(f"{where}: array '{name}' is malformed ({exc})") from exc
-    return arr.astype(_DTYPES[name])
-
-
-def _expected_shapes(header: dict[str, Any], rows: int) -> dict[str, tuple[int, ...]]:
-    s, c, n = int(header["heightmap_size"]), int(header["in_hand_channels"]), int(header["action_dims"])
-    image, hand, scalar = (rows, s, s), (rows, c, 24, 24), (rows,)
-    return {
-        "heightmap": image,
-        "in_hand": hand,
-        "holding": scalar,
-        "action": (rows, n),
-        "reward": scalar,
-        "done": scalar,
-        "next_heightmap": image,
-        "next_in_hand": hand,
-        "next_holding": scalar,
-        "step_left": scalar,
-        "expert": scalar,
-    }
-
-
-def _check_shapes(arrays: dict[str, np.ndarray], header: dict[str, Any], where: str) -> None:
-    missing = [f.name for f in fields(TransitionBatch) if f.name not in arrays]
-    if missing:
-        raise DatasetError(f"{where}: missing arrays {missing}")
-    rows = int(arrays["action"].shape[0]) if arrays["action"].ndim else -1
-    for name, shape in _expected_shapes(header, rows).items():
-        if tuple(arrays[name].shape) != shape:
-            raise DatasetError(
-                f"{where}: wrong shape for '{name}': {tuple(arrays[name].shape)}, expected {shape}"
-            )
+        arr = unpack_array(item, name, f.wire_dtypes, (rows, *f.shape))
+    except WireError as exc:
+        raise DatasetError(f"{where}: {exc}") from exc
+    problem = f.problem(arr, name)
+    if problem:
+        raise DatasetError(f"{where}: {problem}")
+    return arr.astype(f.dtype)
 
 
 # -- writing ----------------------------------------------------------------------------------------
-def _pack_header(header: dict[str, Any]) -> bytes:
-    raw = msgpack.packb(header, use_bin_type=True)
-    return _PREAMBLE.pack(MAGIC, FORMAT_VERSION, len(raw), zlib.crc32(raw)) + raw
-
-
 def _header_identity(header: dict[str, Any]) -> dict[str, Any]:
     """The parts of a header that must agree for a resumed run to append to an existing file."""
     return {k: v for k, v in header.items() if k != "creation"}
@@ -183,14 +179,16 @@ class DatasetWriter:
     ``resume=True`` on an existing file checks that its header matches ``header`` (creation info aside),
     truncates an incomplete tail chunk and appends after the valid ones; ``chunks`` then lists what the file
     already held (with the ``meta`` each append recorded) so a generator can continue where it stopped.
-    Without ``resume`` an existing file is replaced.
+    Without ``resume`` an existing file is replaced. ``spec`` gives the schema (default: the header's).
     """
 
-    def __init__(self, path: str | Path, header: dict[str, Any], resume: bool = False) -> None:
+    def __init__(
+        self, path: str | Path, header: dict[str, Any], resume: bool = False, spec: WireSpec | None = None
+    ) -> None:
         self.path = Path(path)
         self.header = _complete_header(dict(header), self.path)
+        self.schema = _schema(self.header, spec, self.path)
         self.chunks: list[ChunkInfo] = []
-        self._cctx = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
         if resume and self.path.exists() and self.path.stat().st_size > 0:
             scan = scan_dataset(self.path)
             if _header_identity(scan.header) != _header_identity(msgpack.unpackb(msgpack.packb(self.header))):
@@ -207,7 +205,7 @@ class DatasetWriter:
         else:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-            self._file.write(_pack_header(self.header))
+            self._file.write(PREAMBLE.pack(self.header))
             self._file.flush()
 
     @property
@@ -216,18 +214,20 @@ class DatasetWriter:
 
     def append(self, batch: TransitionBatch, meta: dict[str, Any] | None = None) -> None:
         """Write ``batch`` as one chunk (with optional msgpack-able ``meta``) and flush it to the OS."""
-        arrays = {f.name: np.asarray(getattr(batch, f.name)) for f in fields(TransitionBatch)}
-        _check_shapes(arrays, self.header, f"append to '{self.path}'")
+        arrays = {n: np.asarray(a) for n, a in batch.arrays.items() if n in self.schema.batch_names}
+        problem = self.schema.problem(arrays)
+        if problem:
+            raise DatasetError(f"append to '{self.path}': {problem}")
         body = {
             "n": len(batch),
             "meta": meta or {},
-            "arrays": {name: _encode_array(name, arr) for name, arr in arrays.items()},
+            "arrays": {n: _encode_array(self.schema.field(n), a) for n, a in arrays.items()},
         }
-        payload = self._cctx.compress(msgpack.packb(body, use_bin_type=True))
+        payload = compression.compress(msgpack.packb(body, use_bin_type=True), level=ZSTD_LEVEL)
         offset = self._file.tell()
-        self._file.write(_CHUNK_HEAD.pack(CHUNK_MAGIC, len(payload), zlib.crc32(payload)) + payload)
+        self._file.write(CHUNKS.pack(payload))
         self._file.flush()
-        self.chunks.append(ChunkInfo(offset, _CHUNK_HEAD.size + len(payload), len(batch), meta or {}))
+        self.chunks.append(ChunkInfo(offset, CHUNKS.head.size + len(payload), len(batch), meta or {}))
 
     def close(self) -> None:
         if not self._file.closed:
@@ -244,29 +244,29 @@ class DatasetWriter:
 
 # -- reading ----------------------------------------------------------------------------------------
 def _read_header(f: Any, path: Path) -> tuple[dict[str, Any], int]:
-    pre = f.read(_PREAMBLE.size)
-    if len(pre) < _PREAMBLE.size:
-        raise DatasetError(f"'{path}' is not an expert dataset: file too short ({len(pre)} bytes)")
-    magic, version, length, crc = _PREAMBLE.unpack(pre)
-    if magic != MAGIC:
-        raise DatasetError(f"'{path}' is not an expert dataset: bad magic {magic!r}, expected {MAGIC!r}")
-    if version != FORMAT_VERSION:
-        raise DatasetError(
-            f"'{path}': unsupported dataset format version {version} (this build reads {FORMAT_VERSION})"
-        )
-    raw = f.read(length)
-    if len(raw) < length:
-        raise DatasetError(f"'{path}': truncated header ({len(raw)} of {length} bytes)")
-    if zlib.crc32(raw) != crc:
-        raise DatasetError(f"'{path}': header checksum mismatch")
-    header = msgpack.unpackb(raw, raw=False)
-    if not isinstance(header, dict):
-        raise DatasetError(f"'{path}': header is not a map")
-    return _complete_header(header, path), _PREAMBLE.size + length
+    try:
+        header, end = PREAMBLE.read(f, path)
+    except FramingError as exc:
+        raise DatasetError(str(exc)) from exc
+    return _complete_header(header, path), end
 
 
-def _chunks(path: Path, decode_arrays: bool) -> Iterator[tuple[dict[str, Any], ChunkInfo, dict[str, Any]]]:
-    """Yield (header, chunk info, chunk body) per complete chunk; a torn tail yields a final info-less item.
+def _body(payload: bytes, where: str) -> tuple[int, dict[str, Any], dict[str, Any]]:
+    """(rows, meta, arrays) of one chunk payload."""
+    try:
+        body = msgpack.unpackb(compression.decompress(payload, MAX_CHUNK_BYTES), raw=False)
+        rows, meta, arrays = int(body["n"]), dict(body["meta"]), dict(body["arrays"])
+    except (compression.CompressionError, ValueError, KeyError, TypeError) as exc:
+        raise DatasetError(f"{where} does not decode ({exc})") from exc
+    return rows, meta, arrays
+
+
+def _chunks(
+    path: Path, decode: bool, spec: WireSpec | None = None
+) -> Iterator[tuple[dict[str, Any], ChunkInfo, dict[str, Any]]]:
+    """Yield (header, info, {}) first, then (header, chunk info, arrays) per complete chunk (arrays decoded
+    and checked against ``spec``'s schema, default the header's, when ``decode``); a torn tail yields a final
+    item whose info has ``length`` -1.
 
     A corrupt complete chunk (bad magic, checksum, undecodable payload) raises: only the tail of a file can
     legitimately be incomplete, because chunks are only ever appended.
@@ -274,44 +274,30 @@ def _chunks(path: Path, decode_arrays: bool) -> Iterator[tuple[dict[str, Any], C
     with open(path, "rb") as f:
         header, pos = _read_header(f, path)
         yield header, ChunkInfo(pos, 0, 0, {}), {}
-        dctx = zstandard.ZstdDecompressor()
-        size = os.fstat(f.fileno()).st_size
-        k = 0
-        while pos < size:
-            head = f.read(_CHUNK_HEAD.size)
-            if len(head) < _CHUNK_HEAD.size:
-                torn = f"truncated chunk {k} at byte {pos} (head has {len(head)} of {_CHUNK_HEAD.size} bytes)"
-                yield header, ChunkInfo(pos, -1, 0, {"torn": torn}), {}
-                return
-            magic, length, crc = _CHUNK_HEAD.unpack(head)
-            if magic != CHUNK_MAGIC:
-                raise DatasetError(f"'{path}': bad chunk magic {magic!r} in chunk {k} at byte {pos}")
-            payload = f.read(length)
-            if len(payload) < length:
-                torn = f"truncated chunk {k} at byte {pos} ({len(payload)} of {length} payload bytes)"
-                yield header, ChunkInfo(pos, -1, 0, {"torn": torn}), {}
-                return
-            if zlib.crc32(payload) != crc:
-                raise DatasetError(f"'{path}': checksum mismatch in chunk {k} at byte {pos}")
-            try:
-                body = msgpack.unpackb(dctx.decompress(payload), raw=False)
-                rows, meta = int(body["n"]), dict(body["meta"])
-            except (zstandard.ZstdError, ValueError, KeyError, TypeError) as exc:
-                raise DatasetError(f"'{path}': chunk {k} at byte {pos} does not decode ({exc})") from exc
-            info = ChunkInfo(pos, _CHUNK_HEAD.size + length, rows, meta)
-            if decode_arrays:
-                where = f"'{path}' chunk {k} at byte {pos}"
-                names = {f.name for f in fields(TransitionBatch)}
-                arrays = {
-                    n: _decode_array(n, item, where) for n, item in body["arrays"].items() if n in names
-                }
-                _check_shapes(arrays, header, where)
-                if len(arrays["action"]) != rows:
-                    raise DatasetError(f"{where}: holds {len(arrays['action'])} rows, its count says {rows}")
-                body = arrays
-            yield header, info, body
-            pos += info.length
-            k += 1
+        if os.fstat(f.fileno()).st_size <= pos:
+            return
+        schema = _schema(header, spec, path) if decode else None
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+            for k, rec in enumerate(scan_records(buf, pos, CHUNKS)):
+                if isinstance(rec, Damage):
+                    if rec.torn:
+                        torn = f"truncated chunk {k} at byte {rec.offset} ({rec.problem})"
+                        yield header, ChunkInfo(rec.offset, -1, 0, {"torn": torn}), {}
+                        return
+                    raise DatasetError(f"'{path}': {rec.problem} in chunk {k} at byte {rec.offset}")
+                where = f"'{path}' chunk {k} at byte {rec.offset}"
+                rows, meta, arrays = _body(rec.payload, where)
+                info = ChunkInfo(rec.offset, rec.end - rec.offset, rows, meta)
+                if schema is not None:
+                    arrays = _decode_arrays(arrays, schema, rows, where)
+                yield header, info, arrays
+
+
+def _decode_arrays(raw: dict[str, Any], schema: TransitionSchema, rows: int, where: str) -> dict[str, Any]:
+    missing = [n for n in schema.batch_names if n not in raw]
+    if missing:
+        raise DatasetError(f"{where}: missing arrays {missing}")
+    return {n: _decode_array(schema.field(n), n, raw[n], rows, where) for n in schema.batch_names}
 
 
 def _require_file(path: str | Path) -> Path:
@@ -325,7 +311,7 @@ def scan_dataset(path: str | Path) -> DatasetScan:
     """Header and valid chunks of a file, tolerating an incomplete tail (what resuming needs)."""
     path = _require_file(path)
     scan: DatasetScan | None = None
-    for header, info, _ in _chunks(path, decode_arrays=False):
+    for header, info, _ in _chunks(path, decode=False):
         if scan is None:
             scan = DatasetScan(header=header, valid_end=info.offset)
         elif info.length < 0:
@@ -347,35 +333,36 @@ def dataset_counts(chunks: list[ChunkInfo]) -> dict[str, int]:
     }
 
 
-def iter_dataset(path: str | Path) -> Iterator[tuple[dict[str, Any], TransitionBatch]]:
-    """Stream (header, chunk batch) pairs without holding the whole file; any damage raises DatasetError."""
-    path = _require_file(path)
-    items = _chunks(path, decode_arrays=True)
+def _decoded(path: Path, spec: WireSpec | None) -> Iterator[tuple[dict[str, Any], ChunkInfo, dict[str, Any]]]:
+    items = _chunks(path, decode=True, spec=spec)
     next(items)
     for header, info, arrays in items:
         if info.length < 0:
             raise DatasetError(f"'{path}': {info.meta['torn']} (an interrupted writer; rerun it to resume)")
+        yield header, info, arrays
+
+
+def iter_dataset(
+    path: str | Path, spec: WireSpec | None = None
+) -> Iterator[tuple[dict[str, Any], TransitionBatch]]:
+    """Stream (header, chunk batch) pairs without holding the whole file; any damage raises DatasetError.
+    Arrays are checked against ``spec``'s schema (shapes, bounds; default: the header's)."""
+    for header, _, arrays in _decoded(_require_file(path), spec):
         yield header, TransitionBatch(**arrays)
 
 
-def read_dataset(path: str | Path) -> tuple[dict[str, Any], TransitionBatch]:
+def read_dataset(path: str | Path, spec: WireSpec | None = None) -> tuple[dict[str, Any], TransitionBatch]:
     """Read a whole dataset into one batch; the returned header gains ``counts``. Damage raises DatasetError."""
     path = _require_file(path)
-    items = _chunks(path, decode_arrays=True)
-    header = dict(next(items)[0])
-    scan = DatasetScan(header=header)
-    batches = []
-    for _, info, arrays in items:
-        if info.length < 0:
-            raise DatasetError(f"'{path}': {info.meta['torn']} (an interrupted writer; rerun it to resume)")
-        scan.chunks.append(info)
+    with open(path, "rb") as f:
+        header = dict(_read_header(f, path)[0])
+    chunks, batches = [], []
+    for _, info, arrays in _decoded(path, spec):
+        chunks.append(info)
         batches.append(TransitionBatch(**arrays))
     if batches:
         batch = TransitionBatch.concatenate(batches)
     else:
-        empty = _expected_shapes(header, 0)
-        batch = TransitionBatch(
-            **{name: np.zeros(shape, dtype=_DTYPES[name]) for name, shape in empty.items()}
-        )
-    header["counts"] = dataset_counts(scan.chunks)
+        batch = TransitionBatch(**(spec or header_spec(header)).schema.empty(0))
+    header["counts"] = dataset_counts(chunks)
     return header, batch

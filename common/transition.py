@@ -1,10 +1,21 @@
-"""The observation, transition and batch types every role exchanges (env → dataset/wire → replay → learner)."""
+"""The observation, transition and batch types every role exchanges (env → dataset/wire → replay → learner).
+
+Their fields are the run's ``TransitionSchema`` (common.schema): ``Observation`` and ``Transition`` name the
+built-in ones as attributes and keep any field a schema adds in ``extra``; ``TransitionBatch`` holds one
+array per batch name (``heightmap`` … ``next_heightmap`` …), whatever the schema lists.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+
+from common.schema import TransitionSchema, WireSpec, in_hand_channels, value
+
+__all__ = ["Observation", "Transition", "TransitionBatch", "in_hand_channels"]
 
 
 @dataclass
@@ -14,6 +25,7 @@ class Observation:
     heightmap: np.ndarray
     in_hand: np.ndarray
     holding: bool
+    extra: dict[str, Any] = field(default_factory=dict)  # frame fields a schema adds
 
 
 @dataclass
@@ -27,53 +39,61 @@ class Transition:
     next_obs: Observation
     step_left: int
     expert: bool
+    extra: dict[str, Any] = field(default_factory=dict)  # row fields a schema adds
 
 
-@dataclass
 class TransitionBatch:
-    """A batch of transitions as stacked arrays (the learner's input; the replay's and dataset's layout)."""
+    """A batch of transitions as one array per batch name (the learner's input; the replay's and dataset's
+    layout): ``batch.heightmap`` is (B, 90, 90), ``batch.action`` (B, n), ``batch.reward`` (B,), …"""
 
-    heightmap: np.ndarray  # (B, 90, 90) float32
-    in_hand: np.ndarray  # (B, C, 24, 24) float32
-    holding: np.ndarray  # (B,) bool
-    action: np.ndarray  # (B, n) int64
-    reward: np.ndarray  # (B,) float32
-    done: np.ndarray  # (B,) bool
-    next_heightmap: np.ndarray
-    next_in_hand: np.ndarray
-    next_holding: np.ndarray
-    step_left: np.ndarray  # (B,) int64
-    expert: np.ndarray  # (B,) bool
+    __slots__ = ("arrays",)
+
+    def __init__(self, **arrays: np.ndarray) -> None:
+        if not arrays:
+            raise ValueError("a TransitionBatch needs at least one array")
+        object.__setattr__(self, "arrays", dict(arrays))
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        if name == "arrays":
+            raise AttributeError(name)
+        try:
+            return self.arrays[name]
+        except KeyError:
+            raise AttributeError(
+                f"TransitionBatch has no array '{name}' (it has {sorted(self.arrays)})"
+            ) from None
+
+    def __setattr__(self, name: str, arr: np.ndarray) -> None:
+        self.arrays[name] = arr
 
     def __len__(self) -> int:
-        return int(self.action.shape[0])
+        return int(next(iter(self.arrays.values())).shape[0])
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.arrays)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(self.arrays)
 
     def index(self, idx: np.ndarray | slice) -> TransitionBatch:
-        return TransitionBatch(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
+        return TransitionBatch(**{name: arr[idx] for name, arr in self.arrays.items()})
 
     @staticmethod
-    def concatenate(batches: list[TransitionBatch]) -> TransitionBatch:
-        return TransitionBatch(
-            **{f.name: np.concatenate([getattr(b, f.name) for b in batches]) for f in fields(TransitionBatch)}
-        )
+    def concatenate(batches: Sequence[TransitionBatch]) -> TransitionBatch:
+        names = batches[0].names
+        return TransitionBatch(**{n: np.concatenate([b.arrays[n] for b in batches]) for n in names})
 
     @staticmethod
-    def stack(transitions: list[Transition]) -> TransitionBatch:
-        return TransitionBatch(
-            heightmap=np.stack([t.obs.heightmap for t in transitions]).astype(np.float32),
-            in_hand=np.stack([t.obs.in_hand for t in transitions]).astype(np.float32),
-            holding=np.array([t.obs.holding for t in transitions], dtype=bool),
-            action=np.stack([np.asarray(t.action, dtype=np.int64) for t in transitions]),
-            reward=np.array([t.reward for t in transitions], dtype=np.float32),
-            done=np.array([t.done for t in transitions], dtype=bool),
-            next_heightmap=np.stack([t.next_obs.heightmap for t in transitions]).astype(np.float32),
-            next_in_hand=np.stack([t.next_obs.in_hand for t in transitions]).astype(np.float32),
-            next_holding=np.array([t.next_obs.holding for t in transitions], dtype=bool),
-            step_left=np.array([t.step_left for t in transitions], dtype=np.int64),
-            expert=np.array([t.expert for t in transitions], dtype=bool),
-        )
-
-
-def in_hand_channels(action_space: str) -> int:
-    """C of the in-hand image: 1 (rotated crop) in xyt, 3 (projections) in 6dof."""
-    return 1 if action_space == "xyt" else 3
+    def stack(transitions: Sequence[Transition], schema: TransitionSchema | None = None) -> TransitionBatch:
+        """The batch of ``transitions`` in the schema's dtypes (default: the built-in fields)."""
+        schema = schema or WireSpec().schema
+        arrays = {}
+        for f in schema.frame_fields:
+            arrays[f.name] = np.stack([value(t.obs, f.name) for t in transitions]).astype(f.dtype)
+            arrays[f"next_{f.name}"] = np.stack([value(t.next_obs, f.name) for t in transitions]).astype(
+                f.dtype
+            )
+        for f in schema.row_fields:
+            arrays[f.name] = np.stack([np.asarray(value(t, f.name)) for t in transitions]).astype(f.dtype)
+        return TransitionBatch(**{n: arrays[n] for n in schema.batch_names})

@@ -1,28 +1,36 @@
 """The wire format every role speaks (docs/design.md §4): msgpack maps, arrays as ``[dtype, shape, raw bytes]``.
 
 Every message is a msgpack map (``use_bin_type=True``) with ``v`` (``VERSION``) and ``kind``; optionally the
-whole map is zstd level 1 compressed (``compress=True``), which decoders detect by the zstd frame magic.
-Arrays travel as ``[dtype.str, shape, bytes]``, C-contiguous little-endian. Heightmaps and in-hand images
-travel as float16 when the round trip stays within ``FLOAT16_TOLERANCE`` (0.1 mm), else as float32; they
-always decode to float32.
+whole map is zstd level 1 compressed (``compress=True``, ``common.compression``: one frame that declares its
+size), which decoders detect by the zstd frame magic. Arrays travel as ``[dtype.str, shape, bytes]``,
+C-contiguous little-endian (``pack_array`` / ``unpack_array``, public for other message modules). Heightmaps
+and in-hand images follow the one float16 policy (``common.schema.half_if_close``); they decode to float32.
 
-Kinds and their encoders / decoders (decoders take a ``WireSpec`` where shapes depend on the run):
+The transition and batch layouts come from the run's ``TransitionSchema`` (``spec.schema``): each field's
+wire dtypes, per-row shape and value bounds. Kinds and their encoders / decoders:
 
 - ``transition``: ``encode_transition(tr, actor=, incarnation=, episode=, t=, seq=, policy_version=)`` /
-  ``decode_transition(data, spec) -> TransitionMessage``.
+  ``decode_transition(data, spec) -> TransitionMessage``; frame fields inside ``obs`` / ``next_obs``, row
+  fields at the top level, scalars as msgpack scalars.
 - ``ack``: ``encode_ack(actor, incarnation, seqs)`` / ``decode_ack(data) -> Ack``.
 - ``sample_request``: ``encode_sample_request(batch_size, phase)`` / ``decode_sample_request(data)``;
   phase is ``"pretrain"`` (expert table only) or ``"selfplay"`` (mixed by expert_fraction).
 - ``batch``: ``encode_batch(batch, ids=, table=, policy_version=, phase=)`` / ``decode_batch(data, spec)``;
-  the reply to a sample request. ``retry``: ``encode_retry(reason, after)`` / ``decode_retry`` is the reply
-  when the replay cannot serve yet (min_size, rate limiter); ``decode_sample_reply`` returns either.
+  the reply to a sample request; ``table`` holds ``EXPERT_TABLE`` / ``SELFPLAY_TABLE`` per row. ``retry``:
+  ``encode_retry(reason, after)`` / ``decode_retry`` is the reply when the replay cannot serve yet;
+  ``decode_sample_reply`` returns either.
 - ``weights``: ``encode_weights(version, step, arch, tensors)`` / ``decode_weights(data) -> Weights``
   with a crc32 ``checksum`` over the tensor bytes in name order.
 - ``stats``: ``encode_stats(role, ident, data)`` / ``decode_stats``; ``control``: ``encode_control(command)``
   / ``decode_control`` with command ``stop``, ``pause`` or ``resume``.
 
-Decoding validates everything (kind, version, field types, dtypes, shapes, finite values, index ranges) and
-raises ``WireError`` (a ValueError) whose message names the field and the problem.
+Decoding treats every message as hostile and validates everything before anything is allocated or stored:
+the raw size (``MAX_MESSAGE_BYTES``, or a transition's own bound ``transition_max_bytes(spec)``), the zstd
+framing and declared size, kind, version, the exact set of keys (``KEYS``: an unknown field is refused,
+never carried along), field types, dtypes, shapes, finite values, the schema's bounds (heights, reward in
+{0, 1}, action indices, step budget) and counters within ``[0, MAX_COUNTER]`` (2^53). Any problem raises
+``WireError`` whose message names the field; no other exception type escapes a decoder. A new message
+field is added to its encoder, its decoder and its entry in ``KEYS``.
 """
 
 from __future__ import annotations
@@ -35,24 +43,37 @@ from typing import Any
 
 import msgpack
 import numpy as np
-import zstandard
 
-from common.actions import grid_from_config
+from common import compression
+from common.compression import CompressionError, is_compressed
 from common.errors import Asrse3Error
 from common.keys import check_chunk
-from common.transition import Observation, Transition, TransitionBatch, in_hand_channels
+from common.schema import FLOAT16_TOLERANCE, IN_HAND_SIZE, MAX_COUNTER, Field, TransitionSchema, WireSpec
+from common.schema import half_if_close as _half_if_close
+from common.schema import value as _value
+from common.transition import Observation, Transition, TransitionBatch
+
+__all__ = ["FLOAT16_TOLERANCE", "IN_HAND_SIZE", "WireSpec", "is_compressed"]
 
 VERSION = 1
-FLOAT16_TOLERANCE = 1e-4  # metres
-IN_HAND_SIZE = 24
-MAX_MESSAGE_BYTES = 1 << 31  # a decompressed message larger than this is refused
+MAX_MESSAGE_BYTES = 1 << 30  # no message of any kind, compressed or inflated, may be larger
 MAX_BATCH = 4096
 PHASES = ("pretrain", "selfplay")
 CONTROL_COMMANDS = ("stop", "pause", "resume")
-_ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
-_FLOATS = {"<f4": np.float32, "<f2": np.float16}
-_IMAGE_DTYPES = ("<f4", "<f2")
-_INT_DTYPES = ("<i8", "<i4", "<i2", "|i1", "<u2", "|u1")
+EXPERT_TABLE, SELFPLAY_TABLE = 0, 1  # BatchMessage.table codes (the replay's two tables)
+TABLE_NAMES = ("expert", "selfplay")  # by table code
+_ENVELOPE = ("v", "kind")
+_TRANSITION_IDS = ("actor", "incarnation", "episode", "t", "seq", "policy_version")
+_BATCH_EXTRA = ("ids", "table", "policy_version")
+KEYS: dict[str, tuple[str, ...]] = {  # the top-level keys of each kind (transition: see _transition_keys)
+    "ack": ("actor", "incarnation", "seqs"),
+    "sample_request": ("batch_size", "phase"),
+    "batch": ("phase", "n", "arrays", "meta"),
+    "retry": ("reason", "after"),
+    "weights": ("version", "step", "arch", "tensors", "checksum"),
+    "stats": ("role", "id", "time", "data"),
+    "control": ("command", "target"),
+}
 _TENSOR_DTYPES = ("<f4", "<f2", "<f8", "<i8", "<i4", "|b1", "|u1")
 
 
@@ -60,55 +81,31 @@ class WireError(Asrse3Error, ValueError):
     """A message that does not decode or does not match the run's spec; the message says why."""
 
 
-@dataclass(frozen=True)
-class WireSpec:
-    """What a run's messages must look like: heightmap size, in-hand channels, action index ranges."""
-
-    action_space: str = "xyt"
-    heightmap_size: int = 90
-    in_hand_channels: int = 1
-    action_sizes: tuple[int, ...] = (90, 90, 8)
-    in_hand_size: int = IN_HAND_SIZE
-
-    @classmethod
-    def from_config(cls, cfg: Any) -> WireSpec:
-        """The spec of a run ``Config`` (its ``env`` section decides everything)."""
-        grid = grid_from_config(cfg.env)
-        return cls(
-            action_space=grid.action_space,
-            heightmap_size=grid.size,
-            in_hand_channels=in_hand_channels(grid.action_space),
-            action_sizes=tuple(grid.sizes),
-        )
-
-    @property
-    def heightmap_shape(self) -> tuple[int, int]:
-        return (self.heightmap_size, self.heightmap_size)
-
-    @property
-    def in_hand_shape(self) -> tuple[int, int, int]:
-        return (self.in_hand_channels, self.in_hand_size, self.in_hand_size)
+def transition_max_bytes(spec: WireSpec) -> int:
+    """The largest a valid transition message of ``spec`` can be (full-width arrays plus envelope slack)."""
+    return spec.schema.row_bytes() + 64 * 1024
 
 
 # -- framing ----------------------------------------------------------------------------------------------
-def _pack(msg: dict[str, Any], compress: bool) -> bytes:
+def _pack(msg: dict[str, Any], compressed: bool) -> bytes:
     data = msgpack.packb(msg, use_bin_type=True)
-    return zstandard.ZstdCompressor(level=1).compress(data) if compress else data
+    return compression.compress(data, level=1) if compressed else data
 
 
-def is_compressed(data: bytes) -> bool:
-    return bytes(data[:4]) == _ZSTD_MAGIC
-
-
-def _unpack(data: bytes | bytearray | memoryview, kind: str | tuple[str, ...]) -> dict[str, Any]:
-    data = bytes(data)
+def _unpack(
+    data: bytes | bytearray | memoryview, kind: str | tuple[str, ...], max_bytes: int = MAX_MESSAGE_BYTES
+) -> dict[str, Any]:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise WireError(f"a message must be bytes, got {type(data).__name__}")
+    if len(data) > max_bytes:
+        raise WireError(f"message of {len(data)} bytes exceeds the {max_bytes}-byte limit")
     if is_compressed(data):
         try:
-            data = zstandard.ZstdDecompressor().decompress(data, max_output_size=MAX_MESSAGE_BYTES)
-        except zstandard.ZstdError as exc:
-            raise WireError(f"corrupt zstd frame: {exc}") from exc
+            data = compression.decompress(data, max_bytes)
+        except CompressionError as exc:
+            raise WireError(f"compressed message refused: {exc}") from exc
     try:
-        msg = msgpack.unpackb(data, raw=False, strict_map_key=True)
+        msg = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types on garbage
         raise WireError(f"not a msgpack message: {type(exc).__name__}: {exc}") from exc
     if not isinstance(msg, dict):
@@ -121,11 +118,23 @@ def _unpack(data: bytes | bytearray | memoryview, kind: str | tuple[str, ...]) -
     return msg
 
 
+def _only(msg: dict[str, Any], allowed: tuple[str, ...], where: str = "") -> None:
+    """Refuse keys the format does not define (a hostile sender could otherwise smuggle data into storage)."""
+    unknown = [k for k in msg if k not in allowed]
+    if unknown:
+        names = ", ".join(repr(f"{where}{k}") for k in unknown[:5])
+        raise WireError(f"unknown field(s) {names}: this build defines only {', '.join(allowed)}")
+
+
+def _unpack_kind(data: bytes, kind: str, max_bytes: int = MAX_MESSAGE_BYTES) -> dict[str, Any]:
+    msg = _unpack(data, kind, max_bytes)
+    _only(msg, _ENVELOPE + KEYS[kind])
+    return msg
+
+
 def peek_kind(data: bytes) -> str:
     """The ``kind`` of a message without validating its body (for routing by kind)."""
-    return _unpack(
-        data, ("transition", "ack", "sample_request", "batch", "retry", "weights", "stats", "control")
-    )["kind"]
+    return _unpack(data, ("transition", *KEYS))["kind"]
 
 
 # -- field checks -----------------------------------------------------------------------------------------
@@ -142,10 +151,12 @@ def _get(msg: dict[str, Any], name: str, types: type | tuple[type, ...], where: 
     return value
 
 
-def _int(msg: dict[str, Any], name: str, lo: int = 0, where: str = "") -> int:
+def _int(msg: dict[str, Any], name: str, lo: int = 0, where: str = "", hi: int = MAX_COUNTER) -> int:
     value = _get(msg, name, int, where)
     if value < lo:
         raise WireError(f"field '{where}{name}' = {value} must be >= {lo}")
+    if value > hi:
+        raise WireError(f"field '{where}{name}' = {value} exceeds {hi}")
     return value
 
 
@@ -166,7 +177,7 @@ def _chunk_field(msg: dict[str, Any], name: str) -> str:
 
 # -- arrays -----------------------------------------------------------------------------------------------
 def pack_array(arr: np.ndarray) -> list[Any]:
-    """``[dtype, shape, raw bytes]`` of ``arr`` as C-contiguous little-endian."""
+    """``[dtype, shape, raw bytes]`` of ``arr`` as C-contiguous little-endian (any message's array field)."""
     arr = np.asarray(arr)
     if arr.dtype.byteorder == ">" or (arr.dtype.byteorder == "=" and not np.little_endian):
         arr = arr.astype(arr.dtype.newbyteorder("<"))
@@ -175,18 +186,11 @@ def pack_array(arr: np.ndarray) -> list[Any]:
 
 
 def pack_image(arr: np.ndarray, half: bool = True) -> list[Any]:
-    """Pack a height image, as float16 when that loses less than ``FLOAT16_TOLERANCE``."""
+    """Pack an image under the float16 policy (``common.schema.half_if_close``); ``half=False`` keeps f32."""
     arr = np.asarray(arr)
     if arr.dtype == np.float16:
         return pack_array(arr)
-    arr = arr.astype(np.float32, copy=False)
-    if half:
-        h = arr.astype(np.float16)
-        with np.errstate(invalid="ignore", over="ignore"):
-            err = np.abs(h.astype(np.float32) - arr)
-        if arr.size == 0 or float(err.max()) < FLOAT16_TOLERANCE:
-            return pack_array(h)
-    return pack_array(arr)
+    return pack_array(_half_if_close(arr) if half else arr.astype(np.float32, copy=False))
 
 
 def unpack_array(
@@ -196,18 +200,21 @@ def unpack_array(
     shape: tuple[int | None, ...] | None = None,
     finite: bool = True,
 ) -> np.ndarray:
-    """Decode ``[dtype, shape, bytes]``; ``shape`` entries of None match any length."""
+    """Decode ``[dtype, shape, bytes]`` (read-only, no copy) or raise ``WireError`` naming ``name``;
+    ``shape`` entries of None match any length; ``finite`` refuses NaN and infinities in float arrays."""
     if not isinstance(item, (list, tuple)) or len(item) != 3:
         raise WireError(f"field '{name}': an array must be [dtype, shape, bytes]")
     dtype, dims, raw = item
     if not isinstance(dtype, str) or dtype not in dtypes:
         raise WireError(f"field '{name}': dtype {dtype!r} is not one of {', '.join(dtypes)}")
-    if not isinstance(dims, (list, tuple)) or not all(
-        isinstance(d, int) and not isinstance(d, bool) for d in dims
+    if (
+        not isinstance(dims, (list, tuple))
+        or len(dims) > 8
+        or not all(isinstance(d, int) and not isinstance(d, bool) for d in dims)
     ):
-        raise WireError(f"field '{name}': shape must be a list of integers, got {dims!r}")
-    if any(d < 0 for d in dims):
-        raise WireError(f"field '{name}': negative dimension in shape {list(dims)}")
+        raise WireError(f"field '{name}': shape must be a list of at most 8 integers, got {dims!r}")
+    if any(d < 0 or d > MAX_MESSAGE_BYTES for d in dims):
+        raise WireError(f"field '{name}': dimension out of range in shape {list(dims)}")
     if shape is not None and (
         len(dims) != len(shape) or any(s is not None and s != d for s, d in zip(shape, dims, strict=False))
     ):
@@ -219,26 +226,54 @@ def unpack_array(
     count = math.prod(dims)
     if len(raw) != count * dt.itemsize:
         raise WireError(f"field '{name}': {len(raw)} bytes for shape {list(dims)} of {dtype}")
-    arr = np.frombuffer(raw, dtype=dt).reshape(dims)
+    try:
+        arr = np.frombuffer(raw, dtype=dt).reshape(dims)
+    except ValueError as exc:
+        raise WireError(f"field '{name}': shape {list(dims)} does not fit its data ({exc})") from exc
     if finite and dt.kind == "f" and not np.isfinite(arr).all():
         raise WireError(f"field '{name}': holds NaN or infinite values")
     return arr
 
 
-def _image(item: Any, name: str, shape: tuple[int, ...], keep_half: bool = False) -> np.ndarray:
-    arr = unpack_array(item, name, _IMAGE_DTYPES, shape)
-    return arr if keep_half and arr.dtype == np.float16 else arr.astype(np.float32)
-
-
-def _action(item: Any, name: str, sizes: tuple[int, ...], batch: int | None = None) -> np.ndarray:
-    shape: tuple[int | None, ...] = (len(sizes),) if batch is None else (batch, len(sizes))
-    arr = unpack_array(item, name, _INT_DTYPES, shape).astype(np.int64)
-    bad = (arr < 0) | (arr >= np.asarray(sizes, dtype=np.int64))
-    if bad.any():
-        col = int(np.nonzero(bad)[-1][0])
-        value = int(arr.reshape(-1, len(sizes))[bad.reshape(-1, len(sizes)).any(axis=1)][0, col])
-        raise WireError(f"field '{name}[{col}]' = {value} is out of range [0, {sizes[col]})")
+def _checked(f: Field, arr: np.ndarray, label: str) -> np.ndarray:
+    problem = f.problem(arr, label)
+    if problem:
+        raise WireError(problem)
     return arr
+
+
+def _field_array(f: Field, item: Any, label: str, rows: int | None, keep_half: bool = False) -> np.ndarray:
+    """A validated array field (``rows`` leading rows, or one row when None) in the schema's dtype."""
+    shape = f.shape if rows is None else (rows, *f.shape)
+    arr = _checked(f, unpack_array(item, label, f.wire_dtypes, shape), label)
+    if f.image and keep_half and arr.dtype == np.float16:
+        return arr
+    return np.array(arr, dtype=f.dtype)
+
+
+def _encode_value(f: Field, v: Any, half: bool) -> Any:
+    """One row's field as it travels: a msgpack scalar for scalar fields, else an array."""
+    if not f.shape:
+        kind = np.dtype(f.dtype).kind
+        return bool(v) if kind == "b" else int(v) if kind in "iu" else float(v)
+    return pack_image(v, half) if f.image else pack_array(np.asarray(v, dtype=f.dtype))
+
+
+def _encode_rows(f: Field, arr: np.ndarray) -> list[Any]:
+    return pack_image(arr) if f.image else pack_array(np.asarray(arr, dtype=f.dtype))
+
+
+def _decode_value(f: Field, msg: dict[str, Any], where: str, keep_half: bool) -> Any:
+    if f.shape:
+        return _field_array(f, msg.get(f.name), f"{where}{f.name}", None, keep_half)
+    kind = np.dtype(f.dtype).kind
+    if kind == "b":
+        return _get(msg, f.name, bool, where)
+    v = _get(msg, f.name, int, where) if kind in "iu" else _float(msg, f.name, where)
+    if kind in "iu" and not -MAX_COUNTER <= v <= MAX_COUNTER:
+        raise WireError(f"field '{where}{f.name}' = {v} exceeds {MAX_COUNTER} in magnitude")
+    _checked(f, np.asarray(v), f"{where}{f.name}")
+    return v
 
 
 # -- transition -------------------------------------------------------------------------------------------
@@ -255,12 +290,12 @@ class TransitionMessage:
     policy_version: int
 
 
-def _pack_obs(obs: Observation, half: bool) -> dict[str, Any]:
-    return {
-        "heightmap": pack_image(obs.heightmap, half),
-        "in_hand": pack_image(obs.in_hand, half),
-        "holding": bool(obs.holding),
-    }
+_BUILTIN_OBS = ("heightmap", "in_hand", "holding")
+_BUILTIN_ROW = ("action", "reward", "done", "step_left", "expert")
+
+
+def _pack_obs(obs: Observation, schema: TransitionSchema, half: bool) -> dict[str, Any]:
+    return {f.name: _encode_value(f, _value(obs, f.name), half) for f in schema.frame_fields}
 
 
 def encode_transition(
@@ -274,8 +309,11 @@ def encode_transition(
     policy_version: int = 0,
     half: bool = True,
     compress: bool = False,
+    schema: TransitionSchema | None = None,
 ) -> bytes:
-    msg = {
+    """The ``transition`` message of ``tr`` (fields of ``schema``, default the built-in ones)."""
+    schema = schema or WireSpec().schema
+    msg: dict[str, Any] = {
         "v": VERSION,
         "kind": "transition",
         "actor": check_chunk(actor, "actor id"),
@@ -284,41 +322,37 @@ def encode_transition(
         "t": int(t),
         "seq": int(seq),
         "policy_version": int(policy_version),
-        "obs": _pack_obs(tr.obs, half),
-        "action": pack_array(np.asarray(tr.action, dtype=np.int64)),
-        "reward": float(tr.reward),
-        "done": bool(tr.done),
-        "next_obs": _pack_obs(tr.next_obs, half),
-        "step_left": int(tr.step_left),
-        "expert": bool(tr.expert),
+        "obs": _pack_obs(tr.obs, schema, half),
+        "next_obs": _pack_obs(tr.next_obs, schema, half),
     }
+    msg |= {f.name: _encode_value(f, _value(tr, f.name), half) for f in schema.row_fields}
     return _pack(msg, compress)
 
 
-def _unpack_obs(msg: dict[str, Any], name: str, spec: WireSpec, keep_half: bool) -> Observation:
+def _transition_keys(schema: TransitionSchema) -> tuple[str, ...]:
+    return _ENVELOPE + _TRANSITION_IDS + ("obs", "next_obs") + tuple(f.name for f in schema.row_fields)
+
+
+def _unpack_obs(msg: dict[str, Any], name: str, schema: TransitionSchema, keep_half: bool) -> Observation:
     obs = _get(msg, name, dict)
-    return Observation(
-        heightmap=_image(obs.get("heightmap"), f"{name}.heightmap", spec.heightmap_shape, keep_half),
-        in_hand=_image(obs.get("in_hand"), f"{name}.in_hand", spec.in_hand_shape, keep_half),
-        holding=_get(obs, "holding", bool, f"{name}."),
-    )
+    _only(obs, tuple(f.name for f in schema.frame_fields), f"{name}.")
+    values = {f.name: _decode_value(f, obs, f"{name}.", keep_half) for f in schema.frame_fields}
+    extra = {k: values.pop(k) for k in list(values) if k not in _BUILTIN_OBS}
+    return Observation(**values, extra=extra)
 
 
 def decode_transition(data: bytes, spec: WireSpec, keep_half: bool = False) -> TransitionMessage:
     """Decode and validate; images are float32 unless ``keep_half`` leaves float16 ones as read-only float16
     (the replay stores float16 anyway and skips two conversions per image)."""
-    msg = _unpack(data, "transition")
-    tr = Transition(
-        obs=_unpack_obs(msg, "obs", spec, keep_half),
-        action=_action(msg.get("action"), "action", spec.action_sizes),
-        reward=_float(msg, "reward"),
-        done=_get(msg, "done", bool),
-        next_obs=_unpack_obs(msg, "next_obs", spec, keep_half),
-        step_left=_int(msg, "step_left"),
-        expert=_get(msg, "expert", bool),
-    )
+    schema = spec.schema
+    msg = _unpack(data, "transition", transition_max_bytes(spec))
+    _only(msg, _transition_keys(schema))
+    obs = _unpack_obs(msg, "obs", schema, keep_half)
+    next_obs = _unpack_obs(msg, "next_obs", schema, keep_half)
+    rows = {f.name: _decode_value(f, msg, "", keep_half) for f in schema.row_fields}
+    extra = {k: rows.pop(k) for k in list(rows) if k not in _BUILTIN_ROW}
     return TransitionMessage(
-        transition=tr,
+        transition=Transition(obs=obs, next_obs=next_obs, **rows, extra=extra),
         actor=_chunk_field(msg, "actor"),
         incarnation=_int(msg, "incarnation"),
         episode=_int(msg, "episode"),
@@ -348,10 +382,10 @@ def encode_ack(actor: str, incarnation: int, seqs: np.ndarray | list[int]) -> by
 
 
 def decode_ack(data: bytes) -> Ack:
-    msg = _unpack(data, "ack")
+    msg = _unpack_kind(data, "ack")
     seqs = unpack_array(msg.get("seqs"), "seqs", ("<i8",), (None,))
-    if (seqs < 0).any():
-        raise WireError("field 'seqs': sequence numbers must be >= 0")
+    if ((seqs < 0) | (seqs > MAX_COUNTER)).any():
+        raise WireError(f"field 'seqs': sequence numbers must lie in [0, {MAX_COUNTER}]")
     return Ack(_chunk_field(msg, "actor"), _int(msg, "incarnation"), seqs.copy())
 
 
@@ -368,20 +402,24 @@ def encode_sample_request(batch_size: int, phase: str) -> bytes:
     )
 
 
-def decode_sample_request(data: bytes) -> SampleRequest:
-    msg = _unpack(data, "sample_request")
-    size = _int(msg, "batch_size", lo=1)
-    if size > MAX_BATCH:
-        raise WireError(f"field 'batch_size' = {size} exceeds {MAX_BATCH}")
+def _phase(msg: dict[str, Any]) -> str:
     phase = _get(msg, "phase", str)
     if phase not in PHASES:
         raise WireError(f"field 'phase': {phase!r} is not one of {', '.join(PHASES)}")
-    return SampleRequest(size, phase)
+    return phase
+
+
+def decode_sample_request(data: bytes) -> SampleRequest:
+    msg = _unpack_kind(data, "sample_request")
+    size = _int(msg, "batch_size", lo=1)
+    if size > MAX_BATCH:
+        raise WireError(f"field 'batch_size' = {size} exceeds {MAX_BATCH}")
+    return SampleRequest(size, _phase(msg))
 
 
 @dataclass
 class BatchMessage:
-    """A sampled batch: ``ids`` are insert numbers within ``table`` (0 = expert, 1 = self-play)."""
+    """A sampled batch: ``ids`` are insert numbers within ``table`` (``EXPERT_TABLE`` or ``SELFPLAY_TABLE``)."""
 
     batch: TransitionBatch
     ids: np.ndarray
@@ -389,10 +427,6 @@ class BatchMessage:
     policy_version: np.ndarray
     phase: str
     meta: dict[str, Any] = field(default_factory=dict)
-
-
-_BATCH_IMAGES = ("heightmap", "in_hand", "next_heightmap", "next_in_hand")
-_BATCH_FLAGS = ("holding", "done", "next_holding", "expert")
 
 
 def encode_batch(
@@ -404,13 +438,12 @@ def encode_batch(
     phase: str,
     meta: dict[str, Any] | None = None,
     compress: bool = False,
+    schema: TransitionSchema | None = None,
 ) -> bytes:
-    arrays = {name: pack_image(getattr(batch, name)) for name in _BATCH_IMAGES}
-    arrays |= {name: pack_array(np.asarray(getattr(batch, name), dtype=bool)) for name in _BATCH_FLAGS}
+    """The ``batch`` message of the ``schema``'s arrays of ``batch`` (images under the float16 policy)."""
+    schema = schema or WireSpec().schema
+    arrays = {name: _encode_rows(schema.field(name), batch.arrays[name]) for name in schema.batch_names}
     arrays |= {
-        "action": pack_array(np.asarray(batch.action, dtype=np.int64)),
-        "reward": pack_array(np.asarray(batch.reward, dtype=np.float32)),
-        "step_left": pack_array(np.asarray(batch.step_left, dtype=np.int64)),
         "ids": pack_array(np.asarray(ids, dtype=np.int64)),
         "table": pack_array(np.asarray(table, dtype=np.uint8)),
         "policy_version": pack_array(np.asarray(policy_version, dtype=np.int64)),
@@ -427,35 +460,35 @@ def encode_batch(
 
 
 def decode_batch(data: bytes, spec: WireSpec) -> BatchMessage:
-    return _decode_batch_map(_unpack(data, "batch"), spec)
+    return _decode_batch_map(_unpack_kind(data, "batch"), spec)
+
+
+def _counter_array(arrays: dict[str, Any], name: str, n: int) -> np.ndarray:
+    arr = unpack_array(arrays.get(name), name, ("<i8",), (n,))
+    if ((arr < 0) | (arr > MAX_COUNTER)).any():
+        raise WireError(f"field '{name}': values must lie in [0, {MAX_COUNTER}]")
+    return arr.copy()
 
 
 def _decode_batch_map(msg: dict[str, Any], spec: WireSpec) -> BatchMessage:
-    n = _int(msg, "n", lo=1)
-    phase = _get(msg, "phase", str)
-    if phase not in PHASES:
-        raise WireError(f"field 'phase': {phase!r} is not one of {', '.join(PHASES)}")
+    schema = spec.schema
+    n = _int(msg, "n", lo=1, hi=MAX_BATCH)
+    phase = _phase(msg)
     arrays = _get(msg, "arrays", dict)
-    hm = (n, *spec.heightmap_shape)
-    ih = (n, *spec.in_hand_shape)
+    _only(arrays, schema.batch_names + _BATCH_EXTRA, "arrays.")
     batch = TransitionBatch(
-        heightmap=_image(arrays.get("heightmap"), "heightmap", hm),
-        in_hand=_image(arrays.get("in_hand"), "in_hand", ih),
-        holding=unpack_array(arrays.get("holding"), "holding", ("|b1",), (n,)).copy(),
-        action=_action(arrays.get("action"), "action", spec.action_sizes, batch=n),
-        reward=unpack_array(arrays.get("reward"), "reward", ("<f4",), (n,)).copy(),
-        done=unpack_array(arrays.get("done"), "done", ("|b1",), (n,)).copy(),
-        next_heightmap=_image(arrays.get("next_heightmap"), "next_heightmap", hm),
-        next_in_hand=_image(arrays.get("next_in_hand"), "next_in_hand", ih),
-        next_holding=unpack_array(arrays.get("next_holding"), "next_holding", ("|b1",), (n,)).copy(),
-        step_left=unpack_array(arrays.get("step_left"), "step_left", ("<i8",), (n,)).copy(),
-        expert=unpack_array(arrays.get("expert"), "expert", ("|b1",), (n,)).copy(),
+        **{name: _field_array(schema.field(name), arrays.get(name), name, n) for name in schema.batch_names}
     )
+    table = unpack_array(arrays.get("table"), "table", ("|u1",), (n,)).copy()
+    if (table > SELFPLAY_TABLE).any():
+        raise WireError(
+            f"field 'table': codes must be {EXPERT_TABLE} (expert) or {SELFPLAY_TABLE} (self-play)"
+        )
     return BatchMessage(
         batch=batch,
-        ids=unpack_array(arrays.get("ids"), "ids", ("<i8",), (n,)).copy(),
-        table=unpack_array(arrays.get("table"), "table", ("|u1",), (n,)).copy(),
-        policy_version=unpack_array(arrays.get("policy_version"), "policy_version", ("<i8",), (n,)).copy(),
+        ids=_counter_array(arrays, "ids", n),
+        table=table,
+        policy_version=_counter_array(arrays, "policy_version", n),
         phase=phase,
         meta=_get(msg, "meta", dict),
     )
@@ -474,7 +507,7 @@ def encode_retry(reason: str, after: float) -> bytes:
 
 
 def decode_retry(data: bytes) -> Retry:
-    return _retry_map(_unpack(data, "retry"))
+    return _retry_map(_unpack_kind(data, "retry"))
 
 
 def _retry_map(msg: dict[str, Any]) -> Retry:
@@ -484,6 +517,7 @@ def _retry_map(msg: dict[str, Any]) -> Retry:
 def decode_sample_reply(data: bytes, spec: WireSpec) -> BatchMessage | Retry:
     """The reply to a sample request: a batch, or a retry-later notice."""
     msg = _unpack(data, ("batch", "retry"))
+    _only(msg, _ENVELOPE + KEYS[msg["kind"]])
     return _decode_batch_map(msg, spec) if msg["kind"] == "batch" else _retry_map(msg)
 
 
@@ -527,14 +561,14 @@ def encode_weights(
 
 
 def decode_weights(data: bytes) -> Weights:
-    msg = _unpack(data, "weights")
+    msg = _unpack_kind(data, "weights")
     raw = _get(msg, "tensors", dict)
     tensors = {}
     for name, item in raw.items():
         if not isinstance(name, str):
             raise WireError("field 'tensors': tensor names must be strings")
         tensors[name] = unpack_array(item, f"tensors.{name}", _TENSOR_DTYPES)
-    checksum = _int(msg, "checksum")
+    checksum = _int(msg, "checksum", hi=0xFFFFFFFF)
     actual = _packed_checksum(raw)
     if actual != checksum:
         raise WireError(f"field 'checksum': {checksum} does not match the tensors' crc32 {actual}")
@@ -556,7 +590,7 @@ def encode_stats(role: str, ident: str | int, data: dict[str, Any]) -> bytes:
 
 
 def decode_stats(data: bytes) -> Stats:
-    msg = _unpack(data, "stats")
+    msg = _unpack_kind(data, "stats")
     return Stats(
         _chunk_field(msg, "role"), _chunk_field(msg, "id"), _float(msg, "time"), _get(msg, "data", dict)
     )
@@ -575,7 +609,7 @@ def encode_control(command: str, target: str = "*") -> bytes:
 
 
 def decode_control(data: bytes) -> Control:
-    msg = _unpack(data, "control")
+    msg = _unpack_kind(data, "control")
     command = _get(msg, "command", str)
     if command not in CONTROL_COMMANDS:
         raise WireError(f"field 'command': {command!r} is not one of {', '.join(CONTROL_COMMANDS)}")

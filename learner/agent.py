@@ -21,7 +21,9 @@ import numpy as np
 import torch
 
 from common.actions import ActionGrid, grid_from_config
+from common.schema import WireSpec
 from common.transition import Observation, TransitionBatch, in_hand_channels
+from learner.batches import batch_arrays
 from learner.encoders import LevelEncoder
 from learner.losses import bootstrap, huber_td, imitation_loss, imitation_weight, one_step_targets
 from learner.networks import QNetworks, arch_hash, build_networks
@@ -36,6 +38,9 @@ class ActResult:
     q_values: list[np.ndarray]  # q1: (B, S, S) (FCN: (B, 8, S, S)); q2..q_n: (B, n_l)
     explored: np.ndarray  # (B,) bool, True where the action is ε-random
 
+
+_SHORT_NAMES = {"hm": "heightmap", "ih": "in_hand", "g": "holding", "next_hm": "next_heightmap"}
+_SHORT_NAMES |= {"next_ih": "next_in_hand", "next_g": "next_holding"}
 
 def select_head(q: torch.Tensor, holding: torch.Tensor) -> torch.Tensor:
     """(B, 2, N) → (B, N): the pick head where g = 0, the place head where g = 1."""
@@ -238,6 +243,7 @@ class Agent(Policy):
         self.imitation = [imitation_loss(ac, level) for level in range(1, n_levels + 1)]
         self.imitation_weight = imitation_weight(ac)
         self.uses_td = ac.algorithm != "bc"
+        self.schema = WireSpec.from_config(cfg).schema
         self.step = 0
 
     def sync_target(self) -> None:
@@ -245,27 +251,10 @@ class Agent(Policy):
         self.target.load_state_dict(self.nets.state_dict())
 
     def _batch_tensors(self, batch: TransitionBatch) -> dict[str, torch.Tensor]:
-        self._check_obs("batch.", batch.heightmap, batch.in_hand, batch.holding)
-        self._check_obs("batch.next_", batch.next_heightmap, batch.next_in_hand, batch.next_holding)
-        b, n = len(batch), len(self.grid.fields)
-        if batch.action.shape != (b, n):
-            raise ValueError(f"batch.action must have shape ({b}, {n}), got {batch.action.shape}")
-        for name in ("reward", "done", "expert"):
-            if getattr(batch, name).shape != (b,):
-                raise ValueError(f"batch.{name} must have shape ({b},), got {getattr(batch, name).shape}")
-        arrays = {
-            "hm": batch.heightmap.astype(np.float32, copy=False),
-            "ih": batch.in_hand.astype(np.float32, copy=False),
-            "g": batch.holding.astype(bool, copy=False),
-            "action": batch.action.astype(np.int64, copy=False),
-            "reward": batch.reward.astype(np.float32, copy=False),
-            "done": batch.done.astype(bool, copy=False),
-            "next_hm": batch.next_heightmap.astype(np.float32, copy=False),
-            "next_ih": batch.next_in_hand.astype(np.float32, copy=False),
-            "next_g": batch.next_holding.astype(bool, copy=False),
-            "expert": batch.expert.astype(bool, copy=False),
-        }
-        return {k: self._tensor(v) for k, v in arrays.items()}
+        """Tensors of the run schema's arrays (``learner.batches.batch_arrays`` checks names, shapes, bounds)
+        by batch name, plus the short names the loss code uses."""
+        t = {k: self._tensor(v) for k, v in batch_arrays(batch, self.schema).items()}
+        return t | {short: t[name] for short, name in _SHORT_NAMES.items()}
 
     @torch.no_grad()
     def _targets(self, t: dict[str, torch.Tensor]) -> list[torch.Tensor]:

@@ -8,6 +8,8 @@
   answers *retry* (not enough data yet, or its samples-per-insert limiter), the thread waits as told.
 - ``Prefetcher``: runs ``produce(k)`` for k = start, start+1, … on one thread into a bounded queue; ``get``
   hands the batches out in order.
+- ``batch_arrays``: a batch checked against the run's schema (names, shapes, bounds) and cast to its dtypes
+  (float32 images): the arrays the learner turns into its input tensors.
 """
 
 from __future__ import annotations
@@ -17,14 +19,14 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import fields
 from pathlib import Path
 from typing import Generic, TypeVar
 
 import numpy as np
 
-from common.dataset import iter_dataset, scan_dataset
+from common.dataset import header_spec, iter_dataset, scan_dataset
 from common.keys import Keys
+from common.schema import TransitionSchema, half_if_close
 from common.transition import TransitionBatch
 from common.transport import request_batch
 from common.wire import BatchMessage, Retry, WireError, WireSpec
@@ -32,7 +34,6 @@ from common.wire import BatchMessage, Retry, WireError, WireSpec
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
-_IMAGES = ("heightmap", "in_hand", "next_heightmap", "next_in_hand")
 
 
 class Prefetcher(Generic[T]):
@@ -88,35 +89,42 @@ class Prefetcher(Generic[T]):
         self._thread.join(timeout=10.0)
 
 
-def _compact(batch: TransitionBatch) -> TransitionBatch:
-    """Keep image arrays as float16 where that is exact (the dataset stores them so), halving memory."""
-    out = {}
-    for f in fields(TransitionBatch):
-        arr = getattr(batch, f.name)
-        if f.name in _IMAGES:
-            half = arr.astype(np.float16)
-            if np.array_equal(half.astype(np.float32), arr):
-                arr = half
-        out[f.name] = arr
-    return TransitionBatch(**out)
+def _compact(batch: TransitionBatch, schema: TransitionSchema) -> TransitionBatch:
+    """Images under the float16 policy (``half_if_close``: exactly what the dataset stored), halving memory."""
+    images = {n for n in schema.batch_names if schema.field(n).image}
+    return TransitionBatch(**{n: half_if_close(a) if n in images else a for n, a in batch.arrays.items()})
 
 
 def load_expert(path: str | Path) -> tuple[dict, TransitionBatch]:
-    """Read an expert dataset chunk by chunk into one memory-lean batch (images float16 when exact)."""
+    """Read an expert dataset chunk by chunk into one memory-lean batch (images float16 where the file had)."""
     header, parts = scan_dataset(path).header, []
+    schema = header_spec(header).schema
     for _, chunk in iter_dataset(path):
-        parts.append(_compact(chunk))
+        parts.append(_compact(chunk, schema))
     if not parts:
         raise ValueError(f"expert dataset '{path}' holds no transitions")
     return header, TransitionBatch.concatenate(parts)
 
 
 def gather(data: TransitionBatch, idx: np.ndarray) -> TransitionBatch:
-    """Rows ``idx`` of ``data`` with images as float32 (the learner's input dtype)."""
+    """Rows ``idx`` of ``data`` with float16 images back in float32 (the learner's input dtype)."""
     rows = data.index(idx)
-    for name in _IMAGES:
-        setattr(rows, name, getattr(rows, name).astype(np.float32))
-    return rows
+    return TransitionBatch(
+        **{n: a.astype(np.float32) if a.dtype == np.float16 else a for n, a in rows.arrays.items()}
+    )
+
+
+def batch_arrays(batch: TransitionBatch, schema: TransitionSchema) -> dict[str, np.ndarray]:
+    """The schema's arrays of ``batch`` in its dtypes (float32 images), by batch name; ``ValueError`` naming
+    ``batch.<name>`` when one is missing, misshapen or out of bounds (no refused value reaches a gradient)."""
+    rows = len(batch)
+    for name in schema.batch_names:
+        if name not in batch.arrays:
+            raise ValueError(f"batch.{name} is missing")
+        problem = schema.array_problem(name, np.asarray(batch.arrays[name]), rows)
+        if problem:
+            raise ValueError(f"batch.{name}: {problem}")
+    return schema.cast(batch.arrays)
 
 
 class ExpertBatches:

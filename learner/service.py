@@ -34,7 +34,7 @@ from common.config import Config
 from common.keys import Keys
 from common.transport import DataPublisher, QueueQueryable, QueueSubscriber, declare_alive, open_session
 from common.viz import Viz
-from common.wire import BatchMessage, WireError, WireSpec, decode_control, encode_stats, encode_weights
+from common.wire import SELFPLAY_TABLE, BatchMessage, WireError, WireSpec, decode_control, encode_stats, encode_weights
 from learner.agent import Agent
 from learner.batches import ReplayBatches
 from learner.checkpoint import load_checkpoint, restore_rng, save_checkpoint
@@ -44,7 +44,6 @@ log = logging.getLogger(__name__)
 
 CHECKPOINT_NAME = "learner.ckpt"
 STATS_SECONDS = 1.0
-SELFPLAY_TABLE = 1  # wire BatchMessage.table value of self-play rows
 
 
 def snapshot_weights(agent: Agent) -> dict[str, np.ndarray]:

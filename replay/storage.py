@@ -25,11 +25,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.schema import value
 from common.transition import Observation, Transition, TransitionBatch
-from common.wire import WireSpec
+from common.wire import EXPERT_TABLE as EXPERT
+from common.wire import SELFPLAY_TABLE as SELFPLAY
+from common.wire import TABLE_NAMES, WireSpec
 
-EXPERT, SELFPLAY = 0, 1
-TABLE_NAMES = ("expert", "selfplay")
+__all__ = ["EXPERT", "SELFPLAY", "TABLE_NAMES", "ReplayStorage", "Sampled", "Table"]
+_BOOKKEEPING = {"_obs": np.int64, "_next": np.int64, "_policy": np.int64, "_id": np.int64}
 
 
 @dataclass
@@ -50,31 +53,26 @@ def _grown(arr: np.ndarray, length: int) -> np.ndarray:
 
 
 class Table:
-    """One table of transitions over a reference-counted frame pool (see the module docstring)."""
+    """One table of transitions over a reference-counted frame pool (see the module docstring).
+
+    Its arrays are the run's schema (``spec.schema``): one row array per row field and one frame array per
+    frame field, in each field's store dtype (float16 images), plus frame indices, policy versions and ids.
+    """
 
     def __init__(self, name: str, spec: WireSpec, capacity: int, evict: bool) -> None:
         if capacity < 1:
             raise ValueError(f"replay table '{name}': capacity must be >= 1, got {capacity}")
         self.name = name
         self.spec = spec
+        self.schema = spec.schema
         self.evict = evict
         self.capacity = capacity
         self.head = 0  # transitions inserted so far (also the next insert id)
         self.size = 0
-        n_act = len(spec.action_sizes)
-        self._obs = np.zeros(capacity, np.int64)
-        self._next = np.zeros(capacity, np.int64)
-        self._action = np.zeros((capacity, n_act), np.int16)
-        self._reward = np.zeros(capacity, np.float32)
-        self._done = np.zeros(capacity, bool)
-        self._step_left = np.zeros(capacity, np.int32)
-        self._expert = np.zeros(capacity, bool)
-        self._policy = np.zeros(capacity, np.int64)
-        self._id = np.zeros(capacity, np.int64)
+        self._rows = {n: np.zeros(capacity, dt) for n, dt in _BOOKKEEPING.items()}
+        self._rows |= {f.name: np.zeros((capacity, *f.shape), f.store_dtype) for f in self.schema.row_fields}
         frames = 2 * capacity + 1024 if evict else capacity + capacity // 2 + 16
-        self._hm = np.zeros((frames, *spec.heightmap_shape), np.float16)
-        self._ih = np.zeros((frames, *spec.in_hand_shape), np.float16)
-        self._hold = np.zeros(frames, bool)
+        self._frames = {f.name: np.zeros((frames, *f.shape), f.store_dtype) for f in self.schema.frame_fields}
         self._ref = np.zeros(frames, np.int32)
         self._free: list[int] = list(range(frames - 1, -1, -1))
         self._streams: dict[tuple[str, int], _Stream] = {}
@@ -87,8 +85,8 @@ class Table:
     def _grow_frames(self, need: int) -> None:
         old = self._ref.shape[0]
         new = max(old + need, old + old // 2)
-        self._hm, self._ih = _grown(self._hm, new), _grown(self._ih, new)
-        self._hold, self._ref = _grown(self._hold, new), _grown(self._ref, new)
+        self._frames = {n: _grown(a, new) for n, a in self._frames.items()}
+        self._ref = _grown(self._ref, new)
         self._free = list(range(new - 1, old - 1, -1)) + self._free
 
     def _alloc(self, k: int) -> np.ndarray:
@@ -105,14 +103,16 @@ class Table:
         dead = np.unique(slots[self._ref[slots] == 0])
         self._free.extend(dead.tolist())
 
-    @staticmethod
-    def _same_obs(a: Observation, b: Observation) -> bool:
-        return (
-            a.holding == b.holding
-            and a.heightmap.dtype == b.heightmap.dtype
-            and np.array_equal(a.heightmap, b.heightmap)
-            and np.array_equal(a.in_hand, b.in_hand)
-        )
+    def _same_obs(self, a: Observation, b: Observation) -> bool:
+        for f in self.schema.frame_fields:
+            x, y = np.asarray(value(a, f.name)), np.asarray(value(b, f.name))
+            if x.dtype != y.dtype or not np.array_equal(x, y):
+                return False
+        return True
+
+    def _write_frame(self, slot: int, obs: Observation) -> None:
+        for name, arr in self._frames.items():
+            arr[slot] = value(obs, name)
 
     # -- rows -------------------------------------------------------------------------------------------
     def _make_room(self, k: int) -> np.ndarray:
@@ -123,44 +123,21 @@ class Table:
             over = self.size + k - self.capacity
             if over > 0:
                 oldest = (self.head - self.size + np.arange(over)) % self.capacity
-                self._decref(np.concatenate([self._obs[oldest], self._next[oldest]]))
+                self._decref(np.concatenate([self._rows["_obs"][oldest], self._rows["_next"][oldest]]))
                 self.size -= over
             return (self.head + np.arange(k)) % self.capacity
         if self.size + k > self.capacity:
             new = max(self.size + k, self.capacity * 2)
-            for name in (
-                "_obs",
-                "_next",
-                "_action",
-                "_reward",
-                "_done",
-                "_step_left",
-                "_expert",
-                "_policy",
-                "_id",
-            ):
-                setattr(self, name, _grown(getattr(self, name), new))
+            self._rows = {n: _grown(a, new) for n, a in self._rows.items()}
             self.capacity = new
         return self.size + np.arange(k)
 
-    def _write_rows(
-        self,
-        pos: np.ndarray,
-        obs: np.ndarray,
-        nxt: np.ndarray,
-        action: np.ndarray,
-        reward: np.ndarray,
-        done: np.ndarray,
-        step_left: np.ndarray,
-        expert: np.ndarray,
-        policy: np.ndarray,
-    ) -> None:
+    def _write_rows(self, pos: np.ndarray, rows: dict[str, np.ndarray]) -> None:
+        """Write ``rows`` (``_obs``, ``_next``, ``_policy`` and every row field) at positions ``pos``."""
         k = pos.shape[0]
-        self._obs[pos], self._next[pos] = obs, nxt
-        self._action[pos] = action
-        self._reward[pos], self._done[pos] = reward, done
-        self._step_left[pos], self._expert[pos], self._policy[pos] = step_left, expert, policy
-        self._id[pos] = self.head + np.arange(k)
+        for name, arr in rows.items():
+            self._rows[name][pos] = arr
+        self._rows["_id"][pos] = self.head + np.arange(k)
         self.head += k
         self.size += k
 
@@ -181,34 +158,37 @@ class Table:
             if prev is not None:
                 self._decref(np.asarray([prev.slot]))
             obs_slot = int(self._alloc(1)[0])
-            self._hm[obs_slot], self._ih[obs_slot] = tr.obs.heightmap, tr.obs.in_hand
-            self._hold[obs_slot] = bool(tr.obs.holding)
+            self._write_frame(obs_slot, tr.obs)
         next_slot = int(self._alloc(1)[0])
-        self._hm[next_slot], self._ih[next_slot] = tr.next_obs.heightmap, tr.next_obs.in_hand
-        self._hold[next_slot] = bool(tr.next_obs.holding)
+        self._write_frame(next_slot, tr.next_obs)
         if not tr.done:
             self._ref[next_slot] += 1
             nxt = tr.next_obs
-            kept = Observation(np.array(nxt.heightmap), np.array(nxt.in_hand), bool(nxt.holding))
-            self._streams[stream] = _Stream(episode, t, next_slot, kept)
+            kept = {f.name: np.array(value(nxt, f.name)) for f in self.schema.frame_fields}
+            self._streams[stream] = _Stream(episode, t, next_slot, Observation(**_split_extra(kept)))
         ident = self.head
-        self._write_rows(
-            pos,
-            np.asarray([obs_slot]),
-            np.asarray([next_slot]),
-            np.asarray(tr.action, dtype=np.int64)[None],
-            np.asarray([tr.reward], np.float32),
-            np.asarray([tr.done]),
-            np.asarray([tr.step_left]),
-            np.asarray([tr.expert]),
-            np.asarray([policy_version]),
-        )
+        rows = {f.name: np.asarray(value(tr, f.name))[None] for f in self.schema.row_fields}
+        rows |= {"_obs": np.asarray([obs_slot]), "_next": np.asarray([next_slot]), "_policy": policy_version}
+        self._write_rows(pos, rows)
         return ident
 
     def end_streams(self, actor: str, keep_incarnation: int | None = None) -> None:
         """Forget ``actor``'s pending frames (all incarnations except ``keep_incarnation``)."""
         for key in [k for k in self._streams if k[0] == actor and k[1] != keep_incarnation]:
             self._decref(np.asarray([self._streams.pop(key).slot]))
+
+    def _chain(
+        self, batch: TransitionBatch, frames: dict[str, np.ndarray], nexts: dict[str, np.ndarray]
+    ) -> np.ndarray:
+        """Rows whose obs equals the previous row's next_obs (same episode): their frame can be shared."""
+        n = len(batch)
+        reuse = np.zeros(n, bool)
+        same = ~batch.done[:-1]
+        for name in frames:
+            a, b = nexts[name][:-1], frames[name][1:]
+            same &= (a == b).reshape(n - 1, -1).all(axis=1)
+        reuse[1:] = same
+        return reuse
 
     def add_batch(self, batch: TransitionBatch) -> None:
         """Insert rows in episode order (a dataset chunk); row i's obs reuses row i-1's next_obs if equal."""
@@ -217,37 +197,24 @@ class Table:
             return
         if self.evict and n > self.capacity:
             batch, n = batch.index(slice(n - self.capacity, n)), self.capacity
-        hm, nhm = batch.heightmap.astype(np.float16), batch.next_heightmap.astype(np.float16)
-        ih, nih = batch.in_hand.astype(np.float16), batch.next_in_hand.astype(np.float16)
-        reuse = np.zeros(n, bool)
-        reuse[1:] = (
-            ~batch.done[:-1]
-            & (nhm[:-1] == hm[1:]).all(axis=(1, 2))
-            & (nih[:-1] == ih[1:]).all(axis=(1, 2, 3))
-            & (batch.next_holding[:-1] == batch.holding[1:])
-        )
+        names = [f.name for f in self.schema.frame_fields]
+        frames = {k: batch.arrays[k].astype(self._frames[k].dtype) for k in names}
+        nexts = {k: batch.arrays[f"next_{k}"].astype(self._frames[k].dtype) for k in names}
+        reuse = self._chain(batch, frames, nexts)
         pos = self._make_room(n)
         next_slots = self._alloc(n)
-        self._hm[next_slots], self._ih[next_slots], self._hold[next_slots] = nhm, nih, batch.next_holding
         obs_slots = np.empty(n, np.int64)
         fresh = np.nonzero(~reuse)[0]
         obs_slots[fresh] = self._alloc(fresh.shape[0])
-        self._hm[obs_slots[fresh]], self._ih[obs_slots[fresh]] = hm[fresh], ih[fresh]
-        self._hold[obs_slots[fresh]] = batch.holding[fresh]
+        for k in names:
+            self._frames[k][next_slots] = nexts[k]
+            self._frames[k][obs_slots[fresh]] = frames[k][fresh]
         shared = np.nonzero(reuse)[0]
         obs_slots[shared] = next_slots[shared - 1]
         self._ref[obs_slots[shared]] += 1
-        self._write_rows(
-            pos,
-            obs_slots,
-            next_slots,
-            batch.action,
-            batch.reward,
-            batch.done,
-            batch.step_left,
-            batch.expert,
-            np.zeros(n, np.int64),
-        )
+        rows = {f.name: batch.arrays[f.name] for f in self.schema.row_fields}
+        rows |= {"_obs": obs_slots, "_next": next_slots, "_policy": np.zeros(n, np.int64)}
+        self._write_rows(pos, rows)
 
     # -- reads ------------------------------------------------------------------------------------------
     def positions(self, idx: np.ndarray) -> np.ndarray:
@@ -255,37 +222,31 @@ class Table:
         return (self.head - self.size + idx) % self.capacity if self.evict else idx
 
     def gather(self, idx: np.ndarray) -> tuple[TransitionBatch, np.ndarray, np.ndarray]:
-        """The transitions at live indices ``idx``: (batch with float16 images, insert ids, policy versions)."""
+        """The transitions at live indices ``idx``: (batch with float16 images, insert ids, policy versions);
+        row fields come back in their batch dtypes, images stay float16."""
         pos = self.positions(np.asarray(idx, dtype=np.int64))
-        o, x = self._obs[pos], self._next[pos]
-        batch = TransitionBatch(
-            heightmap=self._hm[o],
-            in_hand=self._ih[o],
-            holding=self._hold[o],
-            action=self._action[pos].astype(np.int64),
-            reward=self._reward[pos],
-            done=self._done[pos],
-            next_heightmap=self._hm[x],
-            next_in_hand=self._ih[x],
-            next_holding=self._hold[x],
-            step_left=self._step_left[pos].astype(np.int64),
-            expert=self._expert[pos],
-        )
-        return batch, self._id[pos], self._policy[pos]
+        o, x = self._rows["_obs"][pos], self._rows["_next"][pos]
+        arrays = {}
+        for f in self.schema.frame_fields:
+            arrays[f.name], arrays[f"next_{f.name}"] = self._frames[f.name][o], self._frames[f.name][x]
+        for f in self.schema.row_fields:
+            arrays[f.name] = self._rows[f.name][pos].astype(f.dtype, copy=False)
+        batch = TransitionBatch(**{n: arrays[n] for n in self.schema.batch_names})
+        return batch, self._rows["_id"][pos], self._rows["_policy"][pos]
 
     def nbytes(self) -> int:
         """Bytes the table would occupy with every preallocated page touched."""
-        arrays = (
-            self._obs,
-            self._next,
-            self._action,
-            self._reward,
-            self._done,
-            self._step_left,
-            self._expert,
-        )
-        frames = (self._hm, self._ih, self._hold, self._ref)
-        return sum(a.nbytes for a in arrays + frames + (self._policy, self._id))
+        arrays = [*self._rows.values(), *self._frames.values(), self._ref]
+        return sum(a.nbytes for a in arrays)
+
+
+def _split_extra(values: dict[str, np.ndarray]) -> dict[str, object]:
+    """Observation keyword arguments: the built-in frame fields, the rest under ``extra``."""
+    builtin = ("heightmap", "in_hand", "holding")
+    out: dict[str, object] = {k: values[k] for k in builtin if k in values}
+    out["holding"] = bool(out.get("holding", False))
+    out["extra"] = {k: v for k, v in values.items() if k not in builtin}
+    return out
 
 
 @dataclass

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import struct
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -42,13 +41,14 @@ def test_round_trip_keeps_values_and_counts(tmp_path: Path, action_space: str) -
     want = TransitionBatch.concatenate(batches)
     assert header["task"] == "2s" and header["action_space"] == action_space
     assert header["counts"] == {"transitions": 8, "chunks": 2, "episodes": 2, "episodes_tried": 2}
-    for f in fields(TransitionBatch):
-        a, b = getattr(got, f.name), getattr(want, f.name)
-        assert a.dtype == b.dtype and a.shape == b.shape, f.name
+    assert sorted(got.names) == sorted(want.names)
+    for name in want.names:
+        a, b = got.arrays[name], want.arrays[name]
+        assert a.dtype == b.dtype and a.shape == b.shape, name
         if a.dtype == np.float32:
-            assert np.max(np.abs(a - b)) < FLOAT16_TOLERANCE, f.name
+            assert np.max(np.abs(a - b)) < FLOAT16_TOLERANCE, name
         else:
-            assert np.array_equal(a, b), f.name
+            assert np.array_equal(a, b), name
     streamed = [b for _, b in iter_dataset(path)]
     assert [len(b) for b in streamed] == [5, 3]
 

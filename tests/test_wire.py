@@ -165,7 +165,7 @@ BAD_CASES = {
         lambda: _mutated(lambda m: _set_array(m, ("action",), "<i8", [6], np.zeros(6, np.int64).tobytes())),
         "field 'action': shape [6]",
     ),
-    "corrupt zstd": (lambda: b"\x28\xb5\x2f\xfd" + b"\x00" * 20, "corrupt zstd frame"),
+    "corrupt zstd": (lambda: b"\x28\xb5\x2f\xfd" + b"\x00" * 20, "compressed message refused: zstd frame"),
 }
 
 
