@@ -34,7 +34,15 @@ from common.config import Config
 from common.keys import Keys
 from common.transport import DataPublisher, QueueQueryable, QueueSubscriber, declare_alive, open_session
 from common.viz import Viz
-from common.wire import SELFPLAY_TABLE, BatchMessage, WireError, WireSpec, decode_control, encode_stats, encode_weights
+from common.wire import (
+    SELFPLAY_TABLE,
+    BatchMessage,
+    WireError,
+    WireSpec,
+    decode_control,
+    encode_stats,
+    encode_weights,
+)
 from learner.agent import Agent
 from learner.batches import ReplayBatches
 from learner.checkpoint import load_checkpoint, restore_rng, save_checkpoint
