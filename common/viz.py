@@ -1,69 +1,171 @@
-"""Rerun logging for every role (docs/design.md §8): entity paths, the blueprint, and cheap, rate-limited logging.
+"""Rerun logging for every role (docs/viewer.md): entity paths, the blueprint, and cheap, sampled logging.
 
 Every process of a run logs into one recording (``recording_id`` = the run name), so a viewer merges the
-actors' images and the learner's curves. Sinks: a running viewer (``viz.connect``, gRPC url) or an .rrd file
-per process (``viz.save``: ``run.rrd`` becomes ``run.actor-0.rrd``, ``run.learner-0.rrd``…; open them
-together with ``rerun run.*.rrd``). The SDK batches and sends on its own thread, so a log call only copies the
-array; images are still logged only every ``viz.every`` steps and only by the first ``viz.actors`` actors.
+actors' images, the learner's curves and the run's success rate. All of them share the ``wall_time``
+timeline (the blueprint opens on it), so images and curves show together; the learner's curves are also on
+``learner_step``. Sinks: a running viewer (``viz.connect``, a gRPC url such as the one ``--viewer web``
+serves) or an .rrd file per process (``viz.save``: ``run.rrd`` becomes ``run.actor-0.rrd``,
+``run.learner-0.rrd``…; ``asrse3 train`` puts them in ``<run dir>/recordings/``; open them together with
+``rerun <run dir>/recordings/*.rrd``). The SDK batches and sends on its own thread, so a log call only copies
+arrays; only every ``viz.every``-th episode of the first ``viz.actors`` actors is logged, all its steps
+(picks and places), and closing never waits more than ``CLOSE_SECONDS`` on a viewer that went away.
+
+Entities: ``actor/<id>/heightmap``, ``actor/<id>/in_hand``, ``actor/<id>/q1`` (the chosen head's Q-map,
+viridis, with a colour bar whose ends are labelled with the map's min and max, and the chosen pixel as a
+labelled point), ``actor/<id>/levels`` (the q2..q5 bar charts over each level's values in degrees or cm,
+the chosen bin in red, one label per chart), ``actor/<id>/episode/{success,length}``, ``learner/loss/*``,
+``learner/td_error``, ``actors/success_rate``, ``actors/episode_length`` (from ``common.metrics``).
 """
 
 from __future__ import annotations
 
+import logging
+import time
 from pathlib import Path
 
 import numpy as np
 
+from common.actions import ActionGrid
 from common.config import VizConfig
+
+log = logging.getLogger(__name__)
+
+CLOSE_SECONDS = 2.0
+BAR_WIDTH, BAR_GAP = 6, 3  # pixels of the q1 colour bar and the gap before it
+CHOSEN_RGB = (230, 40, 40)
+BAR_RGB = (90, 140, 200)
+CHART_H, CHART_BAR, CHART_LABEL = 32, 6, 14  # pixels: bar height range, bar width, label strip per level
+# The physical values and units of the levels after q1, in the order of ActionGrid.fields[2:].
+LEVEL_AXES = {"theta": ("θ", "deg"), "z": ("z", "cm"), "phi": ("φ", "deg"), "psi": ("ψ", "deg")}
 
 _VIRIDIS: np.ndarray | None = None
 
 
-def colormap(values: np.ndarray) -> np.ndarray:
-    """Map a 2-D float array to RGB uint8 with viridis, normalised to its own min..max."""
+def _viridis() -> np.ndarray:
     global _VIRIDIS
     if _VIRIDIS is None:
         from matplotlib import colormaps
 
         _VIRIDIS = (colormaps["viridis"](np.linspace(0.0, 1.0, 256))[:, :3] * 255).astype(np.uint8)
+    return _VIRIDIS
+
+
+def colormap(values: np.ndarray) -> np.ndarray:
+    """Map a 2-D float array to RGB uint8 with viridis, normalised to its own min..max."""
+    lut = _viridis()
     v = np.asarray(values, dtype=np.float32)
     lo, hi = float(v.min()), float(v.max())
     if not hi > lo:  # constant (or NaN) map
-        return np.broadcast_to(_VIRIDIS[0], v.shape + (3,)).copy()
+        return np.broadcast_to(lut[0], v.shape + (3,)).copy()
     idx = ((v - lo) * np.float32(255.0 / (hi - lo))).astype(np.uint8)
-    return _VIRIDIS.take(idx, axis=0)
+    return lut.take(idx, axis=0)
 
 
-def blueprint(actor_ids: list[int], level_names: list[str]):  # noqa: ANN201 - rerun.blueprint.Blueprint
-    """Heightmap, Q-map, in-hand image and q2.. bar charts of the sampled actors, next to the curves."""
+def with_colour_bar(rgb: np.ndarray) -> np.ndarray:
+    """``rgb`` with a vertical viridis bar on its right (top = the map's max, bottom = its min)."""
+    h = rgb.shape[0]
+    bar = _viridis()[np.linspace(255, 0, h).astype(np.int64)]
+    out = np.zeros((h, rgb.shape[1] + BAR_GAP + BAR_WIDTH, 3), np.uint8)
+    out[:, : rgb.shape[1]] = rgb
+    out[:, rgb.shape[1] + BAR_GAP :] = bar[:, None, :]
+    return out
+
+
+def level_axes(grid: ActionGrid) -> dict[str, tuple[str, np.ndarray]]:
+    """For each level after q1 (``q2``…): its axis title and bin values in display units."""
+    values = {
+        "theta": np.degrees(grid.thetas),
+        "z": grid.zs * 100.0,
+        "phi": np.degrees(grid.phis),
+        "psi": np.degrees(grid.psis),
+    }
+    out = {}
+    for i, name in enumerate(grid.fields[2:]):
+        symbol, unit = LEVEL_AXES[name]
+        out[f"q{i + 2}"] = (f"{symbol} ({unit})", values[name].astype(np.float32))
+    return out
+
+
+def level_charts(
+    q_values: list[np.ndarray], chosen: np.ndarray, axes: dict[str, tuple[str, np.ndarray]]
+) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """The q2.. bar charts of one step as one RGB image (a row of bars per level, each scaled to the level's
+    min..max, the chosen bin in red) and one label per row: level, axis and its range, chosen value, Q range.
+
+    Drawn with numpy rather than as Rerun bar charts, which cost ~1 ms each to log."""
+    names = list(axes)[: len(q_values)]
+    n_max = max(len(axes[q][1]) for q in names)
+    pitch = CHART_BAR + 2
+    img = np.full((len(names) * (CHART_H + CHART_LABEL), n_max * pitch, 3), 24, np.uint8)
+    where, labels = [], []
+    rows = np.arange(CHART_H)[:, None]
+    for i, q in enumerate(names):
+        title, xs = axes[q]
+        v = np.asarray(q_values[i], np.float32).reshape(-1)[: len(xs)]
+        k = int(chosen[i])
+        lo, hi = float(v.min()), float(v.max())
+        h = 1 + np.round((v - lo) / (hi - lo) * (CHART_H - 1)) if hi > lo else np.full(len(v), CHART_H // 2)
+        mask = np.repeat(rows >= CHART_H - h[None, :], pitch, axis=1)
+        mask[:, (np.arange(mask.shape[1]) % pitch) >= CHART_BAR] = False
+        colour = np.where((np.arange(mask.shape[1]) // pitch == k)[:, None], CHOSEN_RGB, BAR_RGB)
+        top = i * (CHART_H + CHART_LABEL) + CHART_LABEL
+        block = img[top : top + CHART_H, : mask.shape[1]]
+        block[mask] = np.broadcast_to(colour, block.shape)[mask]
+        where.append([0.0, top - CHART_LABEL / 2])
+        labels.append(
+            f"{q}: Q over {title} {xs[0]:.4g}..{xs[-1]:.4g}; chosen {xs[k]:.4g} (Q {v[k]:.3g}); "
+            f"Q {lo:.3g}..{hi:.3g}"
+        )
+    return img, np.asarray(where, np.float32), labels
+
+
+def blueprint(actor_ids: list[int], grid: ActionGrid):  # noqa: ANN201 - rerun.blueprint.Blueprint
+    """Heightmap, Q-map, in-hand image and q2.. bar charts of the sampled actors, above the run's curves."""
     import rerun.blueprint as rrb
 
+    levels = "q2" if len(grid.fields) == 3 else "q2..q5"
     actor_rows = []
     for a in actor_ids:
-        bars = [rrb.BarChartView(origin=f"actor/{a}/{n}", name=f"actor {a} {n}") for n in level_names[1:]]
         actor_rows.append(
             rrb.Horizontal(
-                rrb.Spatial2DView(origin=f"actor/{a}/heightmap", name=f"actor {a} heightmap"),
-                rrb.Spatial2DView(origin=f"actor/{a}/q1", name=f"actor {a} q1"),
+                rrb.Spatial2DView(origin=f"actor/{a}/heightmap", name=f"actor {a} heightmap (m)"),
+                rrb.Spatial2DView(origin=f"actor/{a}/q1", name=f"actor {a} q1 (colour bar: min..max)"),
                 rrb.Spatial2DView(origin=f"actor/{a}/in_hand", name=f"actor {a} in-hand"),
-                *bars,
+                rrb.Spatial2DView(origin=f"actor/{a}/levels", name=f"actor {a} {levels} (chosen in red)"),
             )
         )
     curves = rrb.Horizontal(
+        rrb.TimeSeriesView(origin="actors/success_rate", name="success rate (moving average)"),
+        rrb.TimeSeriesView(origin="actors/episode_length", name="episode length"),
         rrb.TimeSeriesView(origin="learner/loss", name="losses"),
         rrb.TimeSeriesView(origin="learner/td_error", name="TD error"),
-        rrb.TimeSeriesView(origin="eval", name="success rate"),
     )
-    return rrb.Blueprint(rrb.Vertical(*actor_rows, curves), collapse_panels=True)
+    return rrb.Blueprint(
+        rrb.Vertical(*actor_rows, curves), rrb.TimePanel(timeline="wall_time"), collapse_panels=True
+    )
+
+
+def recording_path(save: str, role: str, ident: int | str) -> Path:
+    """The .rrd file of one process: ``run.rrd`` -> ``run.<role>-<ident>.rrd``."""
+    p = Path(save)
+    return p.with_name(f"{p.stem}.{role}-{ident}{p.suffix or '.rrd'}")
 
 
 class Viz:
     """A role's Rerun logger; every method is a no-op when visualisation is off for this process."""
 
     def __init__(
-        self, cfg: VizConfig, run: str, role: str, ident: int = 0, level_names: list[str] | None = None
+        self,
+        cfg: VizConfig,
+        run: str,
+        role: str,
+        ident: int = 0,
+        grid: ActionGrid | None = None,
+        level_names: list[str] | None = None,  # transitional: the roles' pre-runtime call, ignored
     ) -> None:
         self.cfg = cfg
         self.role, self.ident = role, ident
+        self.grid = grid or ActionGrid()
         self.enabled = cfg.enabled and (role != "actor" or ident < cfg.actors)
         self.rec = None
         if not self.enabled:
@@ -71,52 +173,103 @@ class Viz:
         import rerun as rr
 
         self.rr = rr
+        self.axes = level_axes(self.grid)
         self.rec = rr.RecordingStream("asrse3", recording_id=run)
         if cfg.connect:
             self.rec.connect_grpc(cfg.connect)
         elif cfg.save:
-            p = Path(cfg.save)
-            self.rec.save(str(p.with_name(f"{p.stem}.{role}-{ident}{p.suffix or '.rrd'}")))
+            path = recording_path(cfg.save, role, ident)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.rec.save(str(path))
         else:
             raise ValueError("viz.enabled needs viz.connect (a viewer url) or viz.save (an .rrd path)")
         if role == "learner":
-            names = level_names or ["q1", "q2"]
-            self.rec.send_blueprint(blueprint(list(range(cfg.actors)), names))
+            self.rec.send_blueprint(blueprint(list(range(cfg.actors)), self.grid))
 
-    def wants_frame(self, step: int) -> bool:
-        return self.enabled and step % max(self.cfg.every, 1) == 0
+    def _now(self, learner_step: int | None = None) -> None:
+        self.rec.set_time("wall_time", timestamp=time.time())
+        if learner_step is not None:
+            self.rec.set_time("learner_step", sequence=int(learner_step))
 
-    def log_actor_step(
+    def wants_episode(self, episode: int) -> bool:
+        """Whether this actor logs the steps of ``episode`` (every ``viz.every``-th one, all its steps)."""
+        return self.enabled and episode % max(self.cfg.every, 1) == 0
+
+    def log_step(
         self,
-        step: int,
         heightmap: np.ndarray,
         in_hand: np.ndarray,
-        q1: np.ndarray,
-        pixel: tuple[int, int],
-        levels: dict[str, np.ndarray],
+        q_values: list[np.ndarray],
+        action: np.ndarray,
     ) -> None:
-        """Images of one actor step: heightmap, in-hand channels, the q1 map with the chosen pixel, q2.. bars."""
+        """One actor step: heightmap, in-hand channels, q1 with its colour bar and chosen pixel, q2.. bars.
+
+        ``q_values`` are one sample's maps (q1: (S, S), or (R, S, S) for the FCN, whose chosen θ slice is
+        shown), ``action`` its grid indices (px, py, θ[, z, φ, ψ])."""
         if not self.enabled:
             return
         rr, rec, base = self.rr, self.rec, f"actor/{self.ident}"
-        rec.set_time("actor_step", sequence=step)
+        self._now()
+        px, py = int(action[0]), int(action[1])
+        q1 = np.asarray(q_values[0], np.float32)
+        if q1.ndim == 3:
+            q1 = q1[int(action[2])]
         rec.log(f"{base}/heightmap", rr.DepthImage(heightmap, meter=1.0, colormap="viridis"))
         rec.log(f"{base}/in_hand", rr.Image(colormap(np.concatenate(list(in_hand), axis=1))))
-        rec.log(f"{base}/q1", rr.Image(colormap(q1)))
+        rec.log(f"{base}/q1", rr.Image(with_colour_bar(colormap(q1))))
+        lo, hi = float(q1.min()), float(q1.max())
+        bar_x = q1.shape[1] + BAR_GAP + BAR_WIDTH / 2
         # Points2D take (x, y) = (column, row): rows of the heightmap are world x.
-        rec.log(f"{base}/q1/chosen", rr.Points2D([[pixel[1], pixel[0]]], radii=1.5, colors=[[255, 0, 0]]))
-        for name, values in levels.items():
-            rec.log(f"{base}/{name}", rr.BarChart(np.asarray(values, dtype=np.float32)))
+        rec.log(
+            f"{base}/q1/labels",
+            rr.Points2D(
+                [[py, px], [bar_x, 0.0], [bar_x, q1.shape[0] - 1.0]],
+                radii=[1.5, 0.1, 0.1],
+                colors=[CHOSEN_RGB, [255, 255, 255], [255, 255, 255]],
+                labels=[f"chosen {q1[px, py]:.3g}", f"max {hi:.3g}", f"min {lo:.3g}"],
+                show_labels=True,
+            ),
+        )
+        if len(q_values) > 1:
+            rgb, where, labels = level_charts(q_values[1:], action[2:], self.axes)
+            rec.log(f"{base}/levels", rr.Image(rgb))
+            rec.log(f"{base}/levels/labels", rr.Points2D(where, radii=0.1, labels=labels, show_labels=True))
 
-    def log_scalars(self, timeline: str, step: int, values: dict[str, float]) -> None:
-        """Curves such as ``learner/loss/td`` or ``eval/success_rate`` (keys are entity paths)."""
+    def log_episode(self, success: bool, length: int) -> None:
+        """The outcome of one of this actor's episodes (every episode, not only the sampled ones)."""
         if not self.enabled:
             return
-        self.rec.set_time(timeline, sequence=step)
+        self._now()
+        self.rec.log(f"actor/{self.ident}/episode/success", self.rr.Scalars(float(bool(success))))
+        self.rec.log(f"actor/{self.ident}/episode/length", self.rr.Scalars(float(length)))
+
+    def log_curves(self, values: dict[str, float], learner_step: int | None = None) -> None:
+        """Curves such as ``learner/loss/td`` or ``actors/success_rate`` (keys are entity paths), at the
+        current wall time and, when given, at ``learner_step``."""
+        if not self.enabled:
+            return
+        self._now(learner_step)
         for path, value in values.items():
             self.rec.log(path, self.rr.Scalars(float(value)))
 
+    # -- transitional: the roles' calls before the runtime restructure; removed when they are hooked --
+    def wants_frame(self, step: int) -> bool:
+        return self.enabled and step % max(self.cfg.every, 1) == 0
+
+    def log_actor_step(self, step, heightmap, in_hand, q1, pixel, levels) -> None:  # noqa: ANN001
+        action = [pixel[0], pixel[1]] + [int(np.argmax(v)) for v in levels.values()]
+        self.log_step(heightmap, in_hand, [q1, *levels.values()], np.asarray(action))
+
+    def log_scalars(self, timeline: str, step: int, values: dict[str, float]) -> None:
+        self.log_curves(values, step if timeline == "learner_step" else None)
+
     def close(self) -> None:
-        if self.rec is not None:
-            self.rec.flush()
-            self.rec.disconnect()
+        """Flush what is queued, waiting at most ``CLOSE_SECONDS`` (a viewer that is gone costs no more)."""
+        if self.rec is None:
+            return
+        try:
+            self.rec.flush(timeout_sec=CLOSE_SECONDS)
+        except Exception as exc:  # the SDK raises on timeout; the data then stays unsent
+            log.warning("rerun: %s; closing without waiting for the viewer", exc)
+        self.rec.disconnect()
+        self.rec = None
