@@ -1,0 +1,72 @@
+"""Weights versions never repeat across learner restarts; actors take only their run's weights, never far ahead.
+
+The version rule: the learner persists each version before publishing it and continues above it after a
+restart (even from an older checkpoint). The actor's gate: weights of another run are refused; a broadcast
+far ahead of the learner's confirmed version, or with another run identity, is checked with the learner
+(``weights/latest``) first, and a forged broadcast cannot ratchet the confirmed version.
+"""
+
+from __future__ import annotations
+
+import types
+
+import pytest
+
+from actor.weights_gate import APPLY, CONFIRM, MAX_AHEAD, REFUSE, WeightsGate
+from learner.versions import RUN_ID_FILE, VERSION_FILE, VersionCounter, VersionFileError, run_identity
+
+
+def test_versions_persist_before_use_and_continue_after_restart(tmp_path):
+    counter = VersionCounter(tmp_path)
+    assert [counter.next() for _ in range(3)] == [1, 2, 3]
+    assert (tmp_path / VERSION_FILE).read_text() == "3\n"
+    # a restart from a checkpoint taken at version 1 continues above 3, never reusing 2 or 3
+    assert VersionCounter(tmp_path, floor=1).next() == 4
+    # a checkpoint ahead of the file (copied from elsewhere) wins
+    assert VersionCounter(tmp_path, floor=10).next() == 11
+    (tmp_path / VERSION_FILE).write_text("garbage")
+    with pytest.raises(VersionFileError, match="not a version number"):
+        VersionCounter(tmp_path)
+
+
+def test_run_identity_is_made_once_per_run_folder(tmp_path):
+    first = run_identity(tmp_path, "5h1")
+    assert first.startswith("5h1:") and len(first) == len("5h1:") + 16
+    assert run_identity(tmp_path, "5h1") == first
+    (tmp_path / "other").mkdir()
+    assert run_identity(tmp_path / "other", "5h1") != first
+    (tmp_path / RUN_ID_FILE).write_text("x")
+    assert run_identity(tmp_path, "5h1") != first  # unreadable id: a new one
+
+
+def _w(run: str, version: int) -> types.SimpleNamespace:
+    return types.SimpleNamespace(run=run, version=version)
+
+
+def test_gate_refuses_other_runs_and_far_ahead_versions():
+    gate = WeightsGate("r")
+    assert gate.broadcast(_w("other:aaaa", 1)) == REFUSE
+    assert gate.refused == {"other_run": 1}
+    assert gate.broadcast(_w("r:real", 1)) == APPLY and gate.identity == "r:real"
+    assert gate.broadcast(_w("r:real", MAX_AHEAD)) == APPLY
+    assert gate.broadcast(_w("r:real", 2**40)) == CONFIRM  # far ahead: ask the learner first
+    assert gate.broadcast(_w("r:forged", 3)) == CONFIRM  # another identity: ask the learner first
+    assert gate.confirmed == 0, "broadcasts must not move the confirmed version"
+    # the learner answers version 40: now broadcasts up to 40 + MAX_AHEAD are taken directly
+    assert gate.answer(_w("r:real", 40), held=MAX_AHEAD) == (APPLY, False)
+    assert gate.broadcast(_w("r:real", 40 + MAX_AHEAD)) == APPLY
+    assert gate.broadcast(_w("r:real", 41 + MAX_AHEAD)) == CONFIRM
+
+
+def test_gate_answer_replaces_forged_weights_and_follows_a_new_run_folder():
+    gate = WeightsGate("r")
+    assert gate.answer(_w("r:real", 5), held=0) == (APPLY, True)  # first weights of this actor
+    # a forged broadcast within reach was applied (version 5 + MAX_AHEAD); the learner's answer is lower:
+    # the held weights are not the learner's, so its answer replaces them
+    assert gate.broadcast(_w("r:real", 5 + MAX_AHEAD)) == APPLY
+    assert gate.answer(_w("r:real", 7), held=5 + MAX_AHEAD) == (APPLY, True)
+    # the learner restarted in a new run folder: new identity, lower versions, applied anyway
+    assert gate.broadcast(_w("r:new", 1)) == CONFIRM
+    assert gate.answer(_w("r:new", 1), held=7) == (APPLY, True)
+    assert gate.identity == "r:new" and gate.confirmed == 1
+    assert gate.answer(_w("x:new", 9), held=1) == (REFUSE, False)
