@@ -1,43 +1,69 @@
 """Append-only, checksummed segment files: the replay's durable log (docs/design.md §5).
 
-A log is a folder of ``seg-<n>.log`` files. Each file is a sequence of frames::
+A log is a folder of ``seg-<n>.log`` files. Each file is a sequence of frames (``common.framing``)::
 
     frame = b"SEGF" · u8 type · u32 payload length · u32 crc32(payload) · payload      (little-endian)
 
 Type 0 is a header (a msgpack map: the delivery state when the segment was started, so older segments can
 be deleted without losing duplicate detection); type 1 is a record (a wire message, zstd level 1
-compressed unless it already is). Every process start opens a fresh segment, so a cut tail is never
-appended to; a segment rolls over once it passes ``segment_bytes``.
+compressed unless it already is). Every process start opens a fresh segment, so a damaged or torn file is
+never appended to; a segment rolls over once it passes ``segment_bytes``.
 
 Durability policy: ``append`` writes into the file buffer; ``sync`` flushes and ``fsync``s. The replay
 calls ``sync`` once per ingest round, before it sends the acks of that round, so an acknowledged transition
 survives a kill -9 of the process and a crash of the host.
 
-``replay()`` reads every segment in order and yields ``("header", dict)`` and ``("record", bytes)``; a torn
-or corrupt frame (a crash mid-write) ends its segment: the file is cut there with a warning, never an error.
+``replay()`` reads every segment in order and yields ``("header", dict)`` and ``("record", bytes)``. Damage
+costs only the damaged bytes, and every loss is logged with the file and byte offsets and counted in
+``damage`` (and ``cut`` for torn tails):
+
+- a frame that does not parse (flipped byte, bad checksum) is skipped and the reader resynchronises on the
+  next valid frame (the ``SEGF`` magic is the sync marker; a candidate must also pass its checksum);
+- a segment with such damage is never cut or rewritten in place: its bytes are kept as
+  ``<name>.corrupt`` and the file is replaced (atomically) by its intact frames, so the next start reads it
+  clean; a torn tail (a crash mid-write: the file ends inside a frame) is skipped and the file left as is;
+- a record whose payload passes its checksum but does not inflate (a zstd frame without declared size, from
+  an older build) is skipped;
+- a gap in the segment numbering (a deleted file) is reported with the missing names (``missing``).
+
 ``prune(keep)`` deletes the oldest closed segments while the newer ones still hold ``keep`` records.
 """
 
 from __future__ import annotations
 
 import logging
+import mmap
 import os
-import struct
-import zlib
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import msgpack
-import zstandard
+
+from common import compression
+from common.framing import Damage, Record, RecordFormat, scan_records
 
 log = logging.getLogger(__name__)
 
 FRAME_MAGIC = b"SEGF"
 HEADER, RECORD = 0, 1
 MAX_FRAME = 1 << 30
-_HEAD = struct.Struct("<4sBII")
-_ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
+FRAMES = RecordFormat(FRAME_MAGIC, typed=True, kinds=(HEADER, RECORD), max_length=MAX_FRAME)
+
+
+@dataclass
+class LogDamage:
+    """One stretch of a segment that was skipped on replay, and why."""
+
+    path: Path
+    offset: int
+    end: int
+    problem: str
+
+
+def _index(path: Path) -> int:
+    return int(path.name.split("-")[1].split(".")[0])
 
 
 class SegmentLog:
@@ -53,68 +79,129 @@ class SegmentLog:
         self._file: Any = None
         self._path: Path | None = None
         self._bytes = 0
-        self.cut = 0  # torn tails cut during replay()
-        self._compress = zstandard.ZstdCompressor(level=1)
+        self.cut = 0  # torn tails skipped during replay()
+        self.damage: list[LogDamage] = []  # every stretch skipped during replay()
+        self.missing: list[str] = []  # segment file names absent from the numbering
 
     def segments(self) -> list[Path]:
         return sorted(self.dir.glob("seg-*.log"))
 
     # -- reading ----------------------------------------------------------------------------------------
     def replay(self) -> Iterator[tuple[str, Any]]:
-        """Yield the log's headers and records in order, cutting torn tails."""
-        decompress = zstandard.ZstdDecompressor()
-        for path in self.segments():
+        """Yield the log's headers and records in order, skipping (and reporting) damaged bytes."""
+        paths = self.segments()
+        self._report_missing(paths)
+        for path in paths:
             count = 0
-            for kind, payload in self._frames(path):
+            for kind, payload in self._segment(path):
                 if kind == HEADER:
-                    yield "header", msgpack.unpackb(payload, raw=False)
+                    yield "header", payload
                 else:
                     count += 1
-                    yield "record", decompress.decompress(payload) if payload[:4] == _ZSTD_MAGIC else payload
+                    yield "record", payload
             self._records[path] = count
 
-    def _frames(self, path: Path) -> Iterator[tuple[int, bytes]]:
+    def _report_missing(self, paths: list[Path]) -> None:
+        present = {_index(p) for p in paths}
+        if not present:
+            return
+        gaps = sorted(set(range(min(present), max(present) + 1)) - present)
+        self.missing = [f"seg-{i:08d}.log" for i in gaps]
+        if self.missing:
+            log.warning(
+                "replay log %s: segment(s) %s missing from the numbering (deleted?): their records are lost",
+                self.dir,
+                ", ".join(self.missing),
+            )
+
+    def _segment(self, path: Path) -> Iterator[tuple[int, Any]]:
+        """(type, decoded payload) of every intact frame of ``path``; damage is logged and set aside."""
+        intact: list[Record] = []
+        damaged = False
+        for item in self._scan(path):
+            if isinstance(item, Damage):
+                damaged |= not item.torn
+                self._skip(path, item.offset, item.end, item.problem, item.torn)
+                continue
+            decoded = self._decode(path, item)
+            if decoded is not None:
+                intact.append(item)
+                yield item.kind, decoded
+        if damaged:
+            self._set_aside(path, intact)
+
+    def _scan(self, path: Path) -> Iterator[Record | Damage]:
         size = path.stat().st_size
-        with path.open("rb") as f:
-            offset = 0
-            while offset < size:
-                head = f.read(_HEAD.size)
-                problem = None
-                if len(head) < _HEAD.size:
-                    problem = "truncated frame head"
-                else:
-                    magic, kind, length, crc = _HEAD.unpack(head)
-                    if magic != FRAME_MAGIC or kind not in (HEADER, RECORD) or length > MAX_FRAME:
-                        problem = "bad frame head"
-                    else:
-                        payload = f.read(length)
-                        if len(payload) < length:
-                            problem = f"truncated frame ({len(payload)} of {length} bytes)"
-                        elif zlib.crc32(payload) != crc:
-                            problem = "checksum mismatch"
-                if problem is not None:
-                    log.warning(
-                        "replay log %s: %s at byte %d of %d; cutting the tail there",
-                        path,
-                        problem,
-                        offset,
-                        size,
-                    )
-                    self.cut += 1
-                    break
-                offset += _HEAD.size + length
-                yield kind, payload
-        if offset < size:
-            with path.open("r+b") as f:
-                f.truncate(offset)
-                os.fsync(f.fileno())
+        if size == 0:
+            return
+        with path.open("rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+            yield from scan_records(buf, 0, FRAMES)
+
+    def _decode(self, path: Path, rec: Record) -> Any:
+        """A frame's payload as yielded (header map, inflated record), or None if it does not decode."""
+        try:
+            if rec.kind == HEADER:
+                header = msgpack.unpackb(rec.payload, raw=False)
+                if not isinstance(header, dict):
+                    raise ValueError("header is not a map")
+                return header
+            if compression.is_compressed(rec.payload):
+                return compression.decompress(rec.payload, MAX_FRAME)
+            return rec.payload
+        except (ValueError, compression.CompressionError) as exc:
+            self._skip(path, rec.offset, rec.end, f"frame does not decode ({exc})", torn=False)
+            return None
+
+    def _skip(self, path: Path, offset: int, end: int, problem: str, torn: bool) -> None:
+        self.damage.append(LogDamage(path, offset, end, problem))
+        if torn:
+            self.cut += 1
+            log.warning(
+                "replay log %s: %s at byte %d: a torn tail (a crash mid-write), %d bytes skipped; the file is "
+                "left as is and never appended to",
+                path,
+                problem,
+                offset,
+                end - offset,
+            )
+        else:
+            log.warning(
+                "replay log %s: %s at byte %d: skipped bytes %d..%d and resynchronised on the next valid frame",
+                path,
+                problem,
+                offset,
+                offset,
+                end,
+            )
+
+    def _set_aside(self, path: Path, intact: list[Record]) -> None:
+        """Keep the damaged file as ``<name>.corrupt`` and replace it by its intact frames (atomically)."""
+        aside = path.with_name(path.name + ".corrupt")
+        n = 1
+        while aside.exists():
+            aside, n = path.with_name(f"{path.name}.corrupt.{n}"), n + 1
+        tmp = path.with_name(path.name + ".tmp")
+        with tmp.open("wb") as f:
+            for rec in intact:
+                f.write(FRAMES.pack(rec.payload, rec.kind))
+            f.flush()
+            os.fsync(f.fileno())
+        os.link(path, aside)
+        os.replace(tmp, path)
+        _fsync_dir(self.dir)
+        log.warning(
+            "replay log %s: damaged; its bytes are kept as %s and the file now holds its %d intact frames",
+            path,
+            aside.name,
+            len(intact),
+        )
 
     # -- writing ----------------------------------------------------------------------------------------
     def start(self, header: dict[str, Any]) -> None:
         """Open a new segment beginning with ``header`` (call after ``replay`` and on every roll)."""
         self.close()
         existing = self.segments()
-        index = int(existing[-1].stem.split("-")[1]) + 1 if existing else 1
+        index = _index(existing[-1]) + 1 if existing else 1
         self._path = self.dir / f"seg-{index:08d}.log"
         self._file = self._path.open("xb")
         self._records[self._path] = 0
@@ -122,14 +209,16 @@ class SegmentLog:
         self._write(HEADER, msgpack.packb(header, use_bin_type=True))
 
     def _write(self, kind: int, payload: bytes) -> None:
-        self._file.write(_HEAD.pack(FRAME_MAGIC, kind, len(payload), zlib.crc32(payload)))
-        self._file.write(payload)
-        self._bytes += _HEAD.size + len(payload)
+        frame = FRAMES.pack(payload, kind)
+        self._file.write(frame)
+        self._bytes += len(frame)
 
     def append(self, record: bytes) -> None:
         if self._file is None:
             raise RuntimeError("SegmentLog.append before start()")
-        self._write(RECORD, record if record[:4] == _ZSTD_MAGIC else self._compress.compress(record))
+        self._write(
+            RECORD, record if compression.is_compressed(record) else compression.compress(record, level=1)
+        )
         self._records[self._path] += 1
 
     @property
@@ -163,3 +252,11 @@ class SegmentLog:
             self.sync()
             self._file.close()
             self._file = None
+
+
+def _fsync_dir(folder: Path) -> None:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

@@ -1,10 +1,13 @@
-"""Segment log: records come back in order across segments, torn tails are cut, old segments pruned."""
+"""Segment log: records come back in order across segments; damage (flipped byte, torn tail, deleted segment,
+undecodable record) costs only the damaged record and is reported; old segments pruned."""
 
 from __future__ import annotations
 
 import logging
+import re
 
 import numpy as np
+import pytest
 
 from replay.segment_log import SegmentLog
 
@@ -34,12 +37,19 @@ def test_records_survive_reopen_and_segment_rolls(tmp_path):
     assert items[0] == ("header", {"n": 0})
 
 
-def test_torn_tail_is_cut_with_warning(tmp_path, caplog):
-    log = SegmentLog(tmp_path)
-    log.start({})
-    for i in range(5):
-        log.append(b"record %d" % i * 100)
+def _log_of(tmp_path, payloads, segment_bytes=64 * 1024 * 1024) -> SegmentLog:
+    log = SegmentLog(tmp_path, segment_bytes=segment_bytes)
+    log.start({"n": 0})
+    for p in payloads:
+        log.append(p)
+        if log.needs_roll:
+            log.start({})
     log.close()
+    return log
+
+
+def test_torn_tail_is_skipped_with_warning_and_never_cut(tmp_path, caplog):
+    log = _log_of(tmp_path, [b"record %d" % i * 100 for i in range(5)])
     path = log.segments()[-1]
     size = path.stat().st_size
     with path.open("r+b") as f:
@@ -48,25 +58,65 @@ def test_torn_tail_is_cut_with_warning(tmp_path, caplog):
         again = SegmentLog(tmp_path)
         got = records(again)
     assert got == [b"record %d" % i * 100 for i in range(4)]
-    assert again.cut == 1 and "cutting the tail" in caplog.text
-    assert path.stat().st_size < size - 7
+    assert (
+        again.cut == 1 and "torn tail" in caplog.text and f"at byte {again.damage[0].offset}" in caplog.text
+    )
+    assert path.stat().st_size == size - 7  # the file is left as it was
     again.start({})
     again.append(b"after restart")
     again.close()
     assert records(SegmentLog(tmp_path))[-1] == b"after restart"
 
 
-def test_corrupt_frame_ends_its_segment(tmp_path):
-    log = SegmentLog(tmp_path)
-    log.start({})
-    for i in range(3):
-        log.append(bytes([65 + i]) * 50)
-    log.close()
+@pytest.mark.parametrize("where", ["payload", "head", "magic"])
+def test_flipped_byte_loses_only_its_record(tmp_path, caplog, where):
+    data = [bytes([65 + i]) * 50 + noise(i, 30) for i in range(6)]
+    log = _log_of(tmp_path, data)
     path = log.segments()[-1]
     raw = bytearray(path.read_bytes())
-    raw[-5] ^= 0xFF  # flip a byte inside the last record
+    third = [m.start() for m in re.finditer(b"SEGF", bytes(raw))][3]  # header frame, then records 0, 1, 2
+    raw[third + {"payload": 20, "head": 6, "magic": 1}[where]] ^= 0xFF
     path.write_bytes(bytes(raw))
-    assert records(SegmentLog(tmp_path)) == [b"A" * 50, b"B" * 50]
+    with caplog.at_level(logging.WARNING):
+        again = SegmentLog(tmp_path)
+        got = records(again)
+    assert got == data[:2] + data[3:]
+    assert len(again.damage) == 1 and again.damage[0].offset == third
+    assert f"at byte {third}" in caplog.text and "resynchronised" in caplog.text
+    aside = path.with_name(path.name + ".corrupt")
+    assert aside.read_bytes() == bytes(raw)  # the damaged bytes are kept, not cut
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        clean = SegmentLog(tmp_path)
+        assert records(clean) == data[:2] + data[3:] and clean.damage == [] and caplog.text == ""
+
+
+def test_deleted_segment_is_reported_by_name(tmp_path, caplog):
+    data = [noise(i, 700) for i in range(12)]
+    log = _log_of(tmp_path, data, segment_bytes=2048)
+    segs = log.segments()
+    assert len(segs) >= 4
+    gone = segs[1]
+    gone.unlink()
+    with caplog.at_level(logging.WARNING):
+        again = SegmentLog(tmp_path, segment_bytes=2048)
+        got = records(again)
+    assert again.missing == [gone.name] and gone.name in caplog.text and "missing" in caplog.text
+    lost = len(data) - len(got)
+    first = next(i for i, (g, d) in enumerate(zip(got, data, strict=False)) if g != d)
+    assert 0 < lost <= 3 and got == data[:first] + data[first + lost :]  # only the deleted segment's records
+
+
+def test_record_that_does_not_inflate_is_skipped(tmp_path, caplog):
+    import zstandard
+
+    streamed = zstandard.ZstdCompressor().compressobj()
+    frame = streamed.compress(b"x" * 100) + streamed.flush()  # no content size in its header
+    log = _log_of(tmp_path, [b"good 1", frame, b"good 2"])
+    with caplog.at_level(logging.WARNING):
+        got = records(SegmentLog(tmp_path))
+    assert got == [b"good 1", b"good 2"] and "does not decode" in caplog.text
+    assert log.segments()
 
 
 def test_prune_keeps_the_newest_records(tmp_path):
