@@ -111,7 +111,7 @@ def level_charts(
         top = i * (CHART_H + CHART_LABEL) + CHART_LABEL
         block = img[top : top + CHART_H, : mask.shape[1]]
         block[mask] = np.broadcast_to(colour, block.shape)[mask]
-        where.append([0.0, top - CHART_LABEL / 2])
+        where.append([img.shape[1] / 2, top - CHART_LABEL / 2])
         labels.append(
             f"{q}: Q over {title} {xs[0]:.4g}..{xs[-1]:.4g}; chosen {xs[k]:.4g} (Q {v[k]:.3g}); "
             f"Q {lo:.3g}..{hi:.3g}"

@@ -1,0 +1,101 @@
+"""``--viewer web`` for real: a process serves Rerun's gRPC endpoint and web viewer, a role-like process streams an
+actor's step into it through ``common.viz``, and headless Chromium (software GL) opens the page and renders it.
+
+The check is on the rendered pixels: the Q-map's viridis yellow and the chosen bin's red appear only once the
+recording's images reached the browser. Needs Debian's ``chromium`` and the ``playwright`` package (dev extra);
+skipped without them. The 0.41 web viewer takes ~40 s to render under SwiftShader.
+"""
+
+from __future__ import annotations
+
+import base64
+import shutil
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import ROOT, free_port
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
+YELLOW = np.array([253, 231, 37])  # the top of viridis: the Q-map's maximum and the colour bar's top
+RED = np.array([230, 40, 40])  # common.viz.CHOSEN_RGB
+
+SERVER = """
+import sys, time
+from common.actions import ActionGrid
+from common.viz import blueprint
+from common.webviewer import serve
+viewer = serve("webtest", int(sys.argv[1]), int(sys.argv[2]), "256MiB", blueprint([0], ActionGrid()))
+print(viewer.grpc_url, flush=True)
+print(viewer.page_url, flush=True)
+time.sleep(float(sys.argv[3]))
+"""
+
+ROLE = """
+import sys
+import numpy as np
+from common.config import VizConfig
+from common.viz import Viz
+viz = Viz(VizConfig(enabled=True, connect=sys.argv[1], actors=1), "webtest", "actor", 0)
+rng = np.random.default_rng(0)
+hm = (rng.random((90, 90)) * 0.1).astype(np.float32)
+q1 = np.add.outer(np.arange(90.0), np.arange(90.0)).astype(np.float32)
+for _ in range(3):
+    viz.log_step(hm, np.zeros((1, 24, 24), np.float32), [q1, rng.random(8)], np.array([80, 80, 3]))
+    viz.log_curves({"actors/success_rate": 0.5, "actors/episode_length": 2.0})
+viz.close()
+"""
+
+
+def _fraction(png: Path, colour: np.ndarray) -> float:
+    from PIL import Image
+
+    rgb = np.asarray(Image.open(png).convert("RGB"), np.int16)
+    return float((np.abs(rgb - colour).max(axis=-1) <= 12).mean())
+
+
+@pytest.mark.slow
+def test_browser_renders_streamed_recording(tmp_path):
+    playwright = pytest.importorskip("playwright.sync_api")
+    if not Path(CHROMIUM).exists():
+        pytest.skip("needs Debian's chromium (apt-get install -y chromium)")
+    grpc_port, web_port = free_port(), free_port()
+    server = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(SERVER), str(grpc_port), str(web_port), "150"],
+        cwd=ROOT, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        grpc_url, page = server.stdout.readline().strip(), server.stdout.readline().strip()
+        assert grpc_url.startswith("rerun+http://") and f":{web_port}/?url=" in page, (grpc_url, page)
+        role = subprocess.run(
+            [sys.executable, "-c", textwrap.dedent(ROLE), grpc_url], cwd=ROOT, timeout=60, capture_output=True
+        )
+        assert role.returncode == 0, role.stderr.decode()
+        shot = tmp_path / "viewer.png"
+        with playwright.sync_playwright() as pw:
+            browser = pw.chromium.launch_persistent_context(
+                str(tmp_path / "profile"), executable_path=CHROMIUM, args=FLAGS, headless=True,
+                viewport={"width": 1600, "height": 900},
+            )  # fmt: skip
+            try:
+                tab = browser.pages[0] if browser.pages else browser.new_page()
+                tab.goto(page, wait_until="load", timeout=30_000)
+                cdp = browser.new_cdp_session(tab)  # its screenshot does not wait for the page to go idle
+                deadline, yellow, red = time.monotonic() + 100.0, 0.0, 0.0
+                while time.monotonic() < deadline and not (yellow > 1e-4 and red > 1e-5):
+                    time.sleep(5.0)
+                    shot.write_bytes(base64.b64decode(cdp.send("Page.captureScreenshot")["data"]))
+                    yellow, red = _fraction(shot, YELLOW), _fraction(shot, RED)
+            finally:
+                browser.close()
+        assert yellow > 1e-4, f"no Q-map pixels in the rendered page after 100 s (screenshot {shot})"
+        assert red > 1e-5, f"no chosen-bin pixels in the rendered page (screenshot {shot})"
+    finally:
+        server.kill()
+        server.wait()
