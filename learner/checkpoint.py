@@ -1,6 +1,6 @@
 """Versioned, self-describing learner checkpoints, written atomically (docs/design.md §6).
 
-Layout (integers little-endian):
+Layout (integers little-endian; the preamble is ``common.framing.Preamble``, shared with the expert dataset):
 
     file    = MAGIC (8 bytes) · u32 format version · u32 header length · u32 crc32(header) · header · payload
     header  = msgpack map: arch (learner.networks.arch_hash), net (what the hash covers, for messages),
@@ -17,23 +17,23 @@ from __future__ import annotations
 
 import io
 import os
-import struct
 import time
 import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import torch
 
 from common.config import Config
 from common.errors import Asrse3Error
+from common.framing import FramingError, Preamble
 from learner.networks import arch_hash, net_spec
 
 MAGIC = b"ASRSE3CK"
 FORMAT_VERSION = 1
-_PREAMBLE = struct.Struct("<8sIII")  # magic, format version, header length, header crc32
+PREAMBLE = Preamble(MAGIC, FORMAT_VERSION, "a learner checkpoint")
+_HEADER_KEYS = ("arch", "net", "config", "counters", "payload_bytes", "payload_crc")
 
 
 class CheckpointError(Asrse3Error, ValueError):
@@ -97,24 +97,20 @@ def save_checkpoint(
     buf = io.BytesIO()
     torch.save({"agent": agent_state, "rng": rng_state()}, buf)
     payload = buf.getbuffer()
-    header = msgpack.packb(
-        {
-            "arch": arch_hash(cfg),
-            "net": asdict(net_spec(cfg)),
-            "config": cfg.to_dict(),
-            "counters": dict(counters),
-            "extra": dict(extra or {}),
-            "created": time.time(),
-            "payload_bytes": len(payload),
-            "payload_crc": zlib.crc32(payload),
-        },
-        use_bin_type=True,
-    )
+    header = {
+        "arch": arch_hash(cfg),
+        "net": asdict(net_spec(cfg)),
+        "config": cfg.to_dict(),
+        "counters": dict(counters),
+        "extra": dict(extra or {}),
+        "created": time.time(),
+        "payload_bytes": len(payload),
+        "payload_crc": zlib.crc32(payload),
+    }
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         with open(tmp, "wb") as f:
-            f.write(_PREAMBLE.pack(MAGIC, FORMAT_VERSION, len(header), zlib.crc32(header)))
-            f.write(header)
+            f.write(PREAMBLE.pack(header))
             f.write(payload)
             f.flush()
             os.fsync(f.fileno())
@@ -126,30 +122,14 @@ def save_checkpoint(
 
 
 def _read_preamble_and_header(f: Any, path: Path) -> tuple[dict[str, Any], int]:
-    pre = f.read(_PREAMBLE.size)
-    if len(pre) < _PREAMBLE.size:
-        raise CheckpointError(f"checkpoint '{path}' is not a checkpoint: file too short ({len(pre)} bytes)")
-    magic, version, length, crc = _PREAMBLE.unpack(pre)
-    if magic != MAGIC:
-        raise CheckpointError(
-            f"'{path}' is not a learner checkpoint: bad magic {magic!r}, expected {MAGIC!r}"
-        )
-    if version != FORMAT_VERSION:
-        raise CheckpointError(
-            f"checkpoint '{path}': unsupported format version {version} (this build reads {FORMAT_VERSION})"
-        )
-    raw = f.read(length)
-    if len(raw) < length:
-        raise CheckpointError(f"checkpoint '{path}' is truncated: header has {len(raw)} of {length} bytes")
-    if zlib.crc32(raw) != crc:
-        raise CheckpointError(f"checkpoint '{path}': header checksum mismatch (corrupt file)")
     try:
-        header = msgpack.unpackb(raw, raw=False)
-        for key in ("arch", "net", "config", "counters", "payload_bytes", "payload_crc"):
-            header[key]
-    except (ValueError, KeyError, TypeError) as exc:
-        raise CheckpointError(f"checkpoint '{path}': header does not decode ({exc!r})") from exc
-    return header, _PREAMBLE.size + length
+        header, end = PREAMBLE.read(f, path)
+    except FramingError as exc:
+        raise CheckpointError(str(exc)) from exc
+    missing = [key for key in _HEADER_KEYS if key not in header]
+    if missing:
+        raise CheckpointError(f"checkpoint '{path}': header lacks {missing} (not written by this project?)")
+    return header, end
 
 
 def _require_file(path: str | Path) -> Path:
