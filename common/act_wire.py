@@ -14,7 +14,8 @@ kinds:
 - ``serve_reply``: ``request``, ``action`` (n,) grid indices, ``fields`` (their names), ``pose`` {x, y, z,
   theta, phi, psi} in metres / radians in the workspace frame, ``primitive`` ("pick" or "place"),
   ``q_value`` (the chosen action's Q at the last level), ``q_levels`` (the chosen Q of every level) and
-  ``checkpoint`` (its identity: file name, arch, step, version, payload crc32).
+  ``checkpoint`` (its identity: file name, arch, step, version, crc32 of the file, task, action space) and ``workspace`` (the x, y, z
+  bounds in metres, heightmap size and resolution the policy was trained for).
 - ``error`` (either server's answer to a request it cannot serve): ``request`` (−1 when the request did not
   decode far enough), ``code`` (``bad_request``, ``no_weights``, ``busy``) and ``reason``, one readable line.
 
@@ -273,6 +274,7 @@ class ServeReply:
     q_value: float
     q_levels: list[float]
     checkpoint: dict[str, Any] = field(default_factory=dict)
+    workspace: dict[str, Any] = field(default_factory=dict)  # x, y, z bounds (m), heightmap_size, resolution
 
 
 def encode_serve_reply(reply: ServeReply) -> bytes:
@@ -285,12 +287,14 @@ def encode_serve_reply(reply: ServeReply) -> bytes:
         "q_value": float(reply.q_value),
         "q_levels": [float(q) for q in reply.q_levels],
         "checkpoint": dict(reply.checkpoint),
+        "workspace": dict(reply.workspace),
     }
     return _pack("serve_reply", body)
 
 
-def decode_serve_reply(data: bytes, spec: WireSpec) -> ServeReply | ErrorReply:
-    """A serve reply, or the server's ``ErrorReply``."""
+def decode_serve_reply(data: bytes, spec: WireSpec | None = None) -> ServeReply | ErrorReply:
+    """A serve reply, or the server's ``ErrorReply``; without ``spec`` (a robot client that does not know the
+    run's config) the action is checked against its own ``fields`` only."""
     msg = _unpack(data, ("serve_reply", "error"))
     if msg["kind"] == "error":
         return _error(msg)
@@ -304,15 +308,23 @@ def decode_serve_reply(data: bytes, spec: WireSpec) -> ServeReply | ErrorReply:
     primitive = _field(msg, "primitive", str)
     if primitive not in PRIMITIVES:
         raise WireError(f"field 'primitive': {primitive!r} is not pick or place")
+    fields_ = tuple(_field(msg, "fields", list))
+    if spec is None:
+        action = unpack_array(msg.get("action"), "action", _ACTION_DTYPES, (len(fields_),)).astype(np.int64)
+        if len(fields_) not in (3, 6) or (action < 0).any():
+            raise WireError(f"field 'action': {action.tolist()} is not a grid action of fields {fields_}")
+    else:
+        action = _actions(msg.get("action"), "action", spec)
     return ServeReply(
         request=_request_id(msg),
-        action=_actions(msg.get("action"), "action", spec),
-        fields=tuple(_field(msg, "fields", list)),
+        action=action,
+        fields=fields_,
         pose=values,
         primitive=primitive,
         q_value=float(_field(msg, "q_value", (float, int))),
         q_levels=[float(q) for q in _field(msg, "q_levels", list)],
         checkpoint=_field(msg, "checkpoint", dict),
+        workspace=_field(msg, "workspace", dict),
     )
 
 
