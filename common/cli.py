@@ -22,6 +22,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("actor.serve:serve_main", "serve a trained checkpoint's policy to a robot client"),
     "train": ("common.supervisor:train_main", "run replay, learner and actors on this host"),
     "status": ("common.status:status_main", "print the live picture of a run"),
+    "metrics": ("common.metrics:metrics_main", "record a run's stats as TensorBoard files and CSV"),
+    "plot": ("common.plot:plot_main", "PNG plots of run folders (several overlay)"),
 }
 
 
