@@ -18,9 +18,12 @@ this file to 1e-5. Conventions shared by both:
 
 from __future__ import annotations
 
-from typing import TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from common.config import EnvConfig
 
 ArrayT = TypeVar("ArrayT")  # a numpy array or a torch tensor
 CROP = 24
@@ -184,36 +187,7 @@ def projection(
     return np.stack([vox.sum(axis=3), vox.sum(axis=2), vox.sum(axis=1)], axis=1).astype(np.float32)
 
 
-def heightmap_from_points(points_xyz: np.ndarray, cfg) -> np.ndarray:  # noqa: ANN001 - EnvConfig-like
-    """A camera's point cloud as the simulator's heightmap: (size, size) float32 metres above the floor.
-
-    ``points_xyz`` (N, 3) are metres in the workspace frame (x, y on the table, z up from its surface), e.g. a
-    depth camera's points moved by its calibrated extrinsics; ``cfg`` has ``workspace_x``, ``workspace_y`` and
-    ``heightmap_size`` (an ``EnvConfig``). Like the simulator's top-down orthographic render, pixel (i, j)
-    (rows = x, columns = y) reads the height at its centre x = x_min + (i + 0.5)·res, y = y_min + (j + 0.5)·res:
-    the point nearest to that centre in x-y among those inside the pixel. Pixels without points read 0 (the
-    floor; fill occlusion holes before calling this when they matter), points outside the workspace are
-    ignored and heights below the floor clip to 0.
-    """
-    pts = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
-    pts = pts[np.isfinite(pts).all(axis=1)]
-    n = int(cfg.heightmap_size)
-    (x0, x1), (y0, y1) = cfg.workspace_x, cfg.workspace_y
-    res_x, res_y = (x1 - x0) / n, (y1 - y0) / n
-    fi, fj = (pts[:, 0] - x0) / res_x, (pts[:, 1] - y0) / res_y
-    i, j = np.floor(fi).astype(np.int64), np.floor(fj).astype(np.int64)
-    inside = (i >= 0) & (i < n) & (j >= 0) & (j < n)
-    i, j, fi, fj, z = i[inside], j[inside], fi[inside], fj[inside], pts[inside, 2]
-    cell = i * n + j
-    off_centre = (fi - i - 0.5) ** 2 + (fj - j - 0.5) ** 2
-    order = np.lexsort((off_centre, cell))  # by cell, nearest to the centre first
-    first = order[np.unique(cell[order], return_index=True)[1]]
-    hm = np.zeros(n * n, dtype=np.float32)
-    hm[cell[first]] = np.maximum(z[first], 0.0)
-    return hm.reshape(n, n)
-
-
-def heightmap_from_points(points_xyz: np.ndarray, cfg) -> np.ndarray:  # noqa: ANN001 - EnvConfig-like
+def heightmap_from_points(points_xyz: np.ndarray, cfg: EnvConfig) -> np.ndarray:
     """A camera's point cloud as the simulator's heightmap: (size, size) float32 metres above the floor.
 
     ``points_xyz`` (N, 3) are metres in the workspace frame (x, y on the table, z up from its surface), e.g. a
