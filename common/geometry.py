@@ -100,6 +100,12 @@ def crop(hm: np.ndarray, px: np.ndarray | int, py: np.ndarray | int) -> np.ndarr
     return padded[np.arange(b)[:, None, None], rows, cols]
 
 
+def bilinear_corners(fr: ArrayT, fc: ArrayT) -> tuple[tuple[int, int, ArrayT], ...]:
+    """The four pixels around a sample at fractional offsets (fr, fc) from its floor pixel, as (row offset,
+    column offset, weight); numpy arrays or torch tensors alike."""
+    return ((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc), (1, 0, fr * (1 - fc)), (1, 1, fr * fc))
+
+
 def _bilinear(hm: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
     """Sample hm (B, H, W) at float pixel coords r, c (B, ...), zero outside."""
     b, h, w = hm.shape
@@ -108,12 +114,7 @@ def _bilinear(hm: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
     r0, c0 = r0.astype(np.int64), c0.astype(np.int64)
     bidx = np.arange(b).reshape((b,) + (1,) * (r.ndim - 1))
     out = np.zeros(r.shape, dtype=np.float32)
-    for dr, dc, wgt in (
-        (0, 0, (1 - fr) * (1 - fc)),
-        (0, 1, (1 - fr) * fc),
-        (1, 0, fr * (1 - fc)),
-        (1, 1, fr * fc),
-    ):
+    for dr, dc, wgt in bilinear_corners(fr, fc):
         rr, cc = r0 + dr, c0 + dc
         ok = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
         out += np.where(ok, hm[bidx, np.clip(rr, 0, h - 1), np.clip(cc, 0, w - 1)], 0.0) * wgt

@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from common.actions import ActionGrid
-from common.geometry import CROP, HALF, ROUND_BIAS, hole_rule
+from common.geometry import CROP, HALF, ROUND_BIAS, bilinear_corners, hole_rule
 
 
 def crop(hm: torch.Tensor, px: torch.Tensor, py: torch.Tensor) -> torch.Tensor:
@@ -33,12 +33,7 @@ def _bilinear(hm: torch.Tensor, r: torch.Tensor, c: torch.Tensor) -> torch.Tenso
     r0, c0 = r0.long(), c0.long()
     flat = hm.reshape(b, h * w)
     out = torch.zeros(r.shape, dtype=hm.dtype, device=hm.device)
-    for dr, dc, wgt in (
-        (0, 0, (1 - fr) * (1 - fc)),
-        (0, 1, (1 - fr) * fc),
-        (1, 0, fr * (1 - fc)),
-        (1, 1, fr * fc),
-    ):
+    for dr, dc, wgt in bilinear_corners(fr, fc):
         rr, cc = r0 + dr, c0 + dc
         ok = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
         idx = (rr.clamp(0, h - 1) * w + cc.clamp(0, w - 1)).reshape(b, -1)
