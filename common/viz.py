@@ -264,12 +264,15 @@ class Viz:
         self.log_curves(values, step if timeline == "learner_step" else None)
 
     def close(self) -> None:
-        """Flush what is queued, waiting at most ``CLOSE_SECONDS`` (a viewer that is gone costs no more)."""
+        """Flush what is queued, waiting at most ``CLOSE_SECONDS``. A viewer that is gone costs no more here;
+        the SDK's exit hook then gives its sink one last ~5 s try, which is why ``asrse3 train`` points the
+        roles at a server inside the supervisor, alive until every role has stopped."""
         if self.rec is None:
             return
+        rec, self.rec = self.rec, None
         try:
-            self.rec.flush(timeout_sec=CLOSE_SECONDS)
-        except Exception as exc:  # the SDK raises on timeout; the data then stays unsent
+            rec.flush(timeout_sec=CLOSE_SECONDS)
+        except Exception as exc:  # the SDK raises on timeout; disconnecting would wait again
             log.warning("rerun: %s; closing without waiting for the viewer", exc)
-        self.rec.disconnect()
-        self.rec = None
+            return
+        rec.disconnect()
