@@ -1,14 +1,44 @@
-"""Command-line entry points of the actor role (``asrse3 expert``, ``asrse3 render``; dispatched lazily)."""
+"""Command-line entry points of the actor role (``asrse3 expert``, ``render``, ``actor``, ``eval``; dispatched
+lazily by ``common.cli``), and the actor's check of a run's config before ``asrse3 train`` starts it."""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import json
-import sys
+import os
 
-from common.config import ConfigError, load_config
-from common.dataset import DatasetError
+from common.cli import add_config_args, command, load_args_config, role_parser
+from common.config import Config, ConfigError
+from common.rundir import RunDir
+
+
+def _import_tasks_quietly() -> None:
+    """Import the task table without pybullet's build-time banner, which it prints on stderr at import and
+    which would bury a one-line refusal of ``asrse3 train``."""
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+            import actor.env.tasks  # noqa: F401
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def _check_task(task: str) -> None:
+    _import_tasks_quietly()
+    from actor.env.tasks import get_task
+
+    try:
+        get_task(task)
+    except ValueError as exc:
+        raise ConfigError(f"config key 'env.task': {exc}") from exc
+
+
+def check_config(cfg: Config, run_dir: RunDir) -> None:
+    """Refuse a config the actors cannot run: an unknown task (``ConfigError`` naming ``env.task``)."""
+    _check_task(cfg.env.task)
 
 
 def _expert_parser() -> argparse.ArgumentParser:
@@ -27,82 +57,69 @@ def _expert_parser() -> argparse.ArgumentParser:
         "--seed", type=int, help="run seed; episode k uses a seed derived from (seed, k) (default: run.seed)"
     )
     ap.add_argument("--out", required=True, help="dataset file to write or resume")
-    ap.add_argument("--config", help="YAML run config")
-    ap.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable"
-    )
+    add_config_args(ap)
     ap.add_argument("--json", action="store_true", help="end with one JSON summary line on stdout")
     return ap
 
 
+@command("asrse3 expert")
 def expert_main(argv: list[str] | None = None) -> int:
     from actor.expert_gen import generate
 
     args = _expert_parser().parse_args(argv)
-    try:
-        cfg = load_config(args.config, args.set)
-        env = dataclasses.replace(
-            cfg.env, task=args.task or cfg.env.task, action_space=args.action_space or cfg.env.action_space
-        )
-        cfg = dataclasses.replace(cfg, env=env)
-        summary = generate(
-            cfg,
-            args.out,
-            transitions=cfg.expert.transitions if args.transitions is None else args.transitions,
-            workers=cfg.expert.workers if args.workers is None else args.workers,
-            seed=cfg.run.seed if args.seed is None else args.seed,
-        )
-    except (ConfigError, DatasetError, ValueError) as exc:
-        print(f"asrse3 expert: {exc}", file=sys.stderr)
-        return 2
+    cfg = load_args_config(args)
+    env = dataclasses.replace(
+        cfg.env, task=args.task or cfg.env.task, action_space=args.action_space or cfg.env.action_space
+    )
+    cfg = dataclasses.replace(cfg, env=env)
+    summary = generate(
+        cfg,
+        args.out,
+        transitions=cfg.expert.transitions if args.transitions is None else args.transitions,
+        workers=cfg.expert.workers if args.workers is None else args.workers,
+        seed=cfg.run.seed if args.seed is None else args.seed,
+    )
     if args.json:
         print(json.dumps(summary), flush=True)
     return 130 if summary["interrupted"] else 0
 
 
+@command("asrse3 render")
 def render_main(argv: list[str] | None = None) -> int:
     from actor.env.render import main
 
     return int(main(argv) or 0)
 
 
+@command("asrse3 actor")
 def actor_main(argv: list[str] | None = None) -> int:
     """``asrse3 actor --config C [--set K=V] --id I --incarnation K [--run-dir D] [--policy P]``."""
-    import logging
-
     from actor.service import ActorService
+    from common.runtime import run_role
 
-    ap = argparse.ArgumentParser(prog="asrse3 actor", description="run one actor process (docs/design.md §7)")
-    ap.add_argument("--config", help="YAML run config")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    ap = role_parser(
+        "asrse3 actor",
+        "run one actor process (docs/design.md §7)",
+        run_dir_help="run folder; the actor leaves actors/actor-<id>.<incarnation>.json there",
+    )
     ap.add_argument("--id", type=int, required=True, help="actor id (0..actor.count-1)")
     ap.add_argument("--incarnation", type=int, default=0, help="restart counter, new on every restart")
-    ap.add_argument(
-        "--run-dir", help="run folder; the actor leaves actors/actor-<id>.<incarnation>.json there"
-    )
     ap.add_argument(
         "--policy",
         choices=("learned", "random", "expert"),
         default="learned",
         help="learned (waits for weights), random, or expert (deconstruction episodes)",
     )
-    ap.add_argument("--json", action="store_true", help="end with one JSON summary line on stdout")
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    try:
-        cfg = load_config(args.config, args.set)
-        service = ActorService(cfg, args.id, args.incarnation, args.policy, run_dir=args.run_dir)
-    except ValueError as exc:
-        print(f"asrse3 actor: {exc}", file=sys.stderr)
-        return 2
-    service.install_signal_handlers()
-    summary = service.run()
-    logging.getLogger("asrse3.actor").info("actor %s done: %s", args.id, json.dumps(summary))
-    if args.json:
-        print(json.dumps(summary), flush=True)
-    return 0
+    cfg = load_args_config(args)
+    run_dir = RunDir(args.run_dir) if args.run_dir else None
+    return run_role(
+        lambda stop: ActorService(cfg, args.id, args.incarnation, args.policy, run_dir=run_dir, stop=stop),
+        args.json,
+    )
 
 
+@command("asrse3 eval")
 def eval_main(argv: list[str] | None = None) -> int:
     """``asrse3 eval --checkpoint CKPT [--task T] [--episodes N] [--workers W] [--seed S] [--json]``."""
     from actor.evaluate import evaluate, format_result
@@ -115,15 +132,12 @@ def eval_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=100, help="episodes to run (default 100)")
     ap.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     ap.add_argument("--seed", type=int, default=0, help="episode k uses a seed derived from (seed, k)")
-    ap.add_argument("--config", help="YAML config whose env section replaces the checkpoint's")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    add_config_args(ap)
     ap.add_argument("--json", action="store_true", help="print the result as one JSON line")
     args = ap.parse_args(argv)
-    try:
-        cfg = load_config(args.config, args.set) if args.config or args.set else None
-        result = evaluate(cfg, args.checkpoint, args.task, args.episodes, args.workers, args.seed)
-    except ValueError as exc:
-        print(f"asrse3 eval: {exc}", file=sys.stderr)
-        return 2
+    cfg = load_args_config(args) if args.config or args.set else None
+    if args.task:
+        _check_task(args.task)
+    result = evaluate(cfg, args.checkpoint, args.task, args.episodes, args.workers, args.seed)
     print(json.dumps(result) if args.json else format_result(result), flush=True)
     return 0

@@ -24,6 +24,7 @@ import torch
 
 from actor.policy import ActorPolicy, ArchitectureMismatch
 from common.config import Config, config_from_dict
+from common.errors import UsageError
 from learner.checkpoint import describe_net, read_checkpoint, read_header
 from learner.networks import arch_hash
 
@@ -106,9 +107,9 @@ def evaluate(
     """Greedy success rate of a checkpoint on ``task`` (default: the config's), with a 95 % Wilson interval,
     mean episode length and the failure reasons counted. ``cfg`` None uses the checkpoint's own config."""
     if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
+        raise UsageError(f"--episodes must be >= 1, got {episodes}")
     if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+        raise UsageError(f"--workers must be >= 1, got {workers}")
     checkpoint = str(checkpoint_path)
     header = read_header(checkpoint)
     cfg = cfg or config_from_dict(header.config)

@@ -24,6 +24,7 @@ import numpy as np
 
 from common.config import Config, EnvConfig, ExpertConfig
 from common.dataset import DatasetWriter, dataset_counts, make_header
+from common.errors import UsageError
 from common.progress import Progress
 from common.transition import TransitionBatch
 
@@ -129,13 +130,13 @@ def generate(
     the complete episodes are kept, the summary says ``interrupted``.
     """
     if transitions <= 0:
-        raise ValueError(f"transitions must be positive, got {transitions}")
+        raise UsageError(f"--transitions must be positive, got {transitions}")
     if workers < 1:
-        raise ValueError(f"workers must be at least 1, got {workers}")
+        raise UsageError(f"--workers must be at least 1, got {workers}")
     from actor.env import TASK_NAMES
 
     if cfg.env.task not in TASK_NAMES:
-        raise ValueError(f"unknown task {cfg.env.task!r} (known: {', '.join(TASK_NAMES)})")
+        raise UsageError(f"unknown task {cfg.env.task!r} (known: {', '.join(TASK_NAMES)})")
     writer = DatasetWriter(out, dataset_header(cfg, seed), resume=True)
     counts = dataset_counts(writer.chunks)
     next_episode, valid, rows = counts["episodes_tried"], counts["episodes"], writer.rows

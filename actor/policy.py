@@ -1,4 +1,7 @@
-"""The actor's CPU policy: the greedy chain of ``learner.agent`` holding the newest weights it was sent.
+"""The actor's learned policy: the greedy chain of ``learner.agent`` holding the newest weights it was sent.
+
+In the actor, a *policy* is how actions are chosen: ``learned`` (this class), ``random`` or ``expert``
+(``POLICIES``); the networks this class runs are its ``chain``.
 
 An actor acts on one observation at a time with a single torch thread (the host runs many actors side by
 side), in the learner's precision setting (bf16 autocast by default: ~2.7× faster than fp32 for the compact
@@ -51,18 +54,18 @@ class ActorPolicy:
         if threads is not None:
             torch.set_num_threads(threads)
         self.cfg = cfg
-        self.policy = Policy(cfg, device="cpu")
-        self.policy.nets.eval().requires_grad_(False)
+        self.chain = Policy(cfg, device="cpu")
+        self.chain.nets.eval().requires_grad_(False)
         self.version = 0
         self.step = 0
 
     @property
     def arch(self) -> str:
-        return self.policy.arch
+        return self.chain.arch
 
     @property
     def grid(self) -> ActionGrid:
-        return self.policy.grid
+        return self.chain.grid
 
     @property
     def has_weights(self) -> bool:
@@ -99,7 +102,7 @@ class ActorPolicy:
             with warnings.catch_warnings():
                 # decoded arrays are read-only views of the message; load_state_dict only copies from them
                 warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
-                self.policy.load_weights(tensors)
+                self.chain.load_weights(tensors)
         except ValueError as exc:
             raise ArchitectureMismatch(str(exc)) from exc
         self.version, self.step = int(version), int(step)
@@ -108,4 +111,4 @@ class ActorPolicy:
         self, obs: Observation, epsilon: float = 0.0, rng: np.random.Generator | None = None
     ) -> ActResult:
         """The greedy chain's action for one observation (batch of one), ε-random with probability ε."""
-        return self.policy.act(obs, epsilon, rng)
+        return self.chain.act(obs, epsilon, rng)

@@ -286,7 +286,12 @@ def _parse_override(item: str) -> tuple[list[str], Any]:
     path = [p for p in dotted.strip().split(".") if p]
     if not path:
         raise ConfigError(f"override '{item}' has an empty key")
-    return path, yaml.safe_load(raw) if raw.strip() else ""
+    try:
+        return path, yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(
+            f"override '{item}': the value is not valid YAML: {' '.join(str(exc).split())}"
+        ) from exc
 
 
 def _validate(cfg: Config) -> None:
@@ -331,7 +336,10 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         p = Path(path)
         if not p.is_file():
             raise ConfigError(f"config file '{p}' does not exist")
-        loaded = yaml.safe_load(p.read_text())
+        try:
+            loaded = yaml.safe_load(p.read_text())
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"config file '{p}' is not valid YAML: {' '.join(str(exc).split())}") from exc
         if loaded is not None and not isinstance(loaded, dict):
             raise ConfigError(f"config file '{p}' must hold a mapping at the top level")
         data = loaded or {}

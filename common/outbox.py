@@ -25,6 +25,7 @@ from collections import OrderedDict
 
 import zenoh
 
+from common.errors import UsageError
 from common.keys import Keys
 from common.transition import Transition
 from common.transport import DataPublisher, Faults
@@ -41,9 +42,9 @@ class Outbox:
 
     def __init__(self, capacity: int, resend_seconds: float) -> None:
         if capacity < 1:
-            raise ValueError(f"outbox capacity must be >= 1, got {capacity}")
+            raise UsageError(f"actor.outbox_size must be >= 1, got {capacity}")
         if resend_seconds <= 0:
-            raise ValueError(f"outbox resend_seconds must be > 0, got {resend_seconds}")
+            raise UsageError(f"actor.resend_seconds must be > 0, got {resend_seconds}")
         self.capacity = capacity
         self.resend_seconds = resend_seconds
         self._items: OrderedDict[int, tuple[bytes, float, int]] = OrderedDict()  # payload, sent, resends

@@ -1,16 +1,20 @@
-"""``asrse3 status``: the live picture of a run, from its liveliness tokens and ``stats/**`` messages."""
+"""``asrse3 status``: the live picture of a run, from its liveliness tokens and ``stats/**`` messages, or, for a
+run that has finished (nothing alive, a ``summary.json`` in its folder), that summary (``--json``: under
+``summary``)."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
-from pathlib import Path
 from typing import Any
 
-from common.config import TransportConfig, load_config
+from common.cli import add_config_args, command
+from common.config import Config, TransportConfig, load_config
+from common.errors import TransportError, UsageError
 from common.keys import Keys
+from common.rundir import RunDir
+from common.statkeys import ActorStat, LearnerStat, ReplayStat
 
 
 def collect(transport: TransportConfig, run: str, seconds: float) -> dict[str, Any]:
@@ -29,7 +33,7 @@ def collect(transport: TransportConfig, run: str, seconds: float) -> dict[str, A
         except WireError:
             return
         latest[f"{st.role}/{st.ident}"] = st.data
-        if st.role == "actor" and "success" in st.data:
+        if st.role == "actor" and ActorStat.SUCCESS in st.data:
             episodes.append(st.data)
 
     sub = session.declare_subscriber(keys.stats_all, on_sample)
@@ -53,46 +57,73 @@ def render(picture: dict[str, Any]) -> str:
         "alive:   " + (", ".join(picture["alive"]) or "nothing (is the run up? is --run-dir right?)")
     )
     if rep := latest.get("replay/0"):
-        sizes = rep.get("sizes", {})
+        sizes = rep.get(ReplayStat.SIZES, {})
         lines.append(
             f"replay:  expert {sizes.get('expert', '?')}  selfplay {sizes.get('selfplay', '?')}  "
-            f"insert {rep.get('insert_rate', 0):.1f}/s  sample {rep.get('sample_rate', 0):.1f}/s  "
-            f"rejected {rep.get('rejected', {})}"
+            f"insert {rep.get(ReplayStat.INSERT_RATE, 0):.1f}/s  sample {rep.get(ReplayStat.SAMPLE_RATE, 0):.1f}/s  "
+            f"rejected {rep.get(ReplayStat.REJECTED, {})}"
         )
     if lrn := latest.get("learner/0"):
         lines.append(
-            f"learner: step {lrn.get('step', '?')}  phase {lrn.get('phase', '?')}  weights v{lrn.get('version', '?')}  "
-            f"{lrn.get('steps_per_s', 0):.2f} steps/s  policy lag {lrn.get('policy_lag', '?')}"
+            f"learner: step {lrn.get(LearnerStat.STEP, '?')}  phase {lrn.get(LearnerStat.PHASE, '?')}  "
+            f"weights v{lrn.get(LearnerStat.VERSION, '?')}  {lrn.get(LearnerStat.STEPS_PER_S, 0):.2f} steps/s  "
+            f"policy lag {lrn.get(LearnerStat.POLICY_LAG, '?')}"
         )
     eps = picture["episodes"]
     if eps:
-        rate = sum(bool(e["success"]) for e in eps) / len(eps)
+        rate = sum(bool(e[ActorStat.SUCCESS]) for e in eps) / len(eps)
         lines.append(f"actors:  {len(eps)} episodes in the window, success {rate:.2f}")
     return "\n".join(lines)
 
 
+def render_summary(summary: dict[str, Any]) -> str:
+    """Human-readable lines of a finished run's ``summary.json``."""
+    learner = summary.get("learner", {})
+    return "\n".join(
+        [
+            f"finished run {summary.get('run_dir', '?')}: {summary.get('outcome', '?')} "
+            f"({summary.get('stop_reason', '?')}) after {float(summary.get('seconds', 0)) / 60:.1f} min",
+            f"episodes {summary.get('episodes', 0)}  success {float(summary.get('success_rate', 0)):.3f}  "
+            f"(last 100: {float(summary.get('success_rate_last_100', 0)):.3f})",
+            f"learner: step {learner.get(LearnerStat.STEP, '?')}  weights v{learner.get(LearnerStat.VERSION, '?')}",
+            f"restarts {summary.get('restarts', {})}",
+        ]
+    )
+
+
+def _config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[Config, RunDir | None]:
+    if args.run_dir:
+        run_dir = RunDir(args.run_dir)
+        if not run_dir.config.is_file():
+            raise UsageError(f"'{run_dir.root}' has no {run_dir.config.name}; is it a run folder?")
+        return load_config(run_dir.config, args.set), run_dir
+    if args.config:
+        return load_config(args.config, args.set), None
+    parser.error("give --run-dir or --config")
+    raise AssertionError  # parser.error exits
+
+
+@command("asrse3 status")
 def status_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="asrse3 status", description="print the live picture of a run")
     p.add_argument("--run-dir", help="a run folder made by `asrse3 train` (finds its config and endpoint)")
-    p.add_argument(
-        "--config", help="run config (for cluster runs: its transport section says where to connect)"
-    )
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    add_config_args(p)
     p.add_argument("--seconds", type=float, default=3.0, help="how long to listen")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    if args.run_dir:
-        run_dir = Path(args.run_dir)
-        if not (run_dir / "config.yaml").is_file():
-            print(f"asrse3 status: '{run_dir}' has no config.yaml; is it a run folder?", file=sys.stderr)
-            return 2
-        cfg = load_config(run_dir / "config.yaml", args.set)
-    elif args.config:
-        cfg = load_config(args.config, args.set)
-    else:
-        p.error("give --run-dir or --config")
+    cfg, run_dir = _config(args, p)
     t = cfg.transport
     transport = TransportConfig(mode="client" if t.mode == "client" else "peer", connect=t.connect, listen=[])
-    picture = collect(transport, cfg.run.name, args.seconds)
+    finished = run_dir is not None and run_dir.summary.is_file()
+    try:
+        picture = collect(transport, cfg.run.name, args.seconds)
+    except TransportError:
+        if not finished:
+            raise
+        picture = {"alive": [], "latest": {}, "episodes": []}
+    if finished and not picture["alive"]:
+        picture["summary"] = json.loads(run_dir.summary.read_text())
+        print(json.dumps(picture, default=str) if args.json else render_summary(picture["summary"]))
+        return 0
     print(json.dumps(picture, default=str) if args.json else render(picture))
     return 0

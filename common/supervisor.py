@@ -5,7 +5,13 @@ cluster uses, and holds the Zenoh session the one-host peers meet through (they 
 endpoint and find each other by gossip). It restarts a role that dies — an actor with a new incarnation, the
 replay (which restores from its segment log), the learner with ``--resume`` from its latest checkpoint —,
 stops everything when the budget (episodes or minutes) is spent or on Ctrl-C, and leaves ``summary.json``
-with the success curve next to the logs and checkpoints.
+with the outcome and the success curve next to the logs and checkpoints (the layout is ``common.rundir``).
+
+Before any role starts, ``check_run`` refuses what cannot work (actor count, each role's ``check_config``:
+task name, expert dataset, model vs the checkpoint of a continued run) with one line. A role's exit code is
+read as a ``common.runtime.RunOutcome``: a role that refused its configuration (exit 2) or died
+``MAX_RESTARTS`` times stops the run as ``failed``, with the last lines of its log on the console; the
+supervisor's own exit code is its outcome's (0 finished or stopped, 1 failed, 130 interrupted).
 """
 
 from __future__ import annotations
@@ -14,11 +20,9 @@ import argparse
 import ctypes
 import ctypes.util
 import json
-import math
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -29,12 +33,22 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+import zenoh
 
+from common.cli import EXIT_USAGE, ROLE_CHECKS, add_config_args, command, resolve
 from common.config import Config, load_config
+from common.errors import UsageError
 from common.keys import Keys
 from common.progress import Progress
+from common.rundir import RunDir
+from common.runtime import RunOutcome, Stop, install_stop_signals
+from common.statkeys import ActorStat, LearnerStat
+from common.transport import free_port
+
+__all__ = ["RunStats", "Supervisor", "free_port", "prepare_run", "train_main"]
 
 MAX_RESTARTS = 5
+LOG_TAIL_LINES = 12  # lines of a failed role's log shown on the console
 # On one host the actors yield the CPU to the learner: with few cores, full-speed actors would starve it.
 ACTOR_NICE = 10
 VIEWER_GRPC = "rerun+http://127.0.0.1:9876/proxy"
@@ -47,12 +61,6 @@ _PR_SET_PDEATHSIG = 1
 def _die_with_supervisor() -> None:
     """In the child before exec: SIGTERM when the supervisor dies, even by SIGKILL (Linux prctl)."""
     _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass
@@ -101,6 +109,16 @@ class Role:
             except ProcessLookupError:
                 pass
 
+    def log_tail(self, lines: int = LOG_TAIL_LINES) -> list[str]:
+        """The last ``lines`` lines of this role's log (its latest incarnation's output)."""
+        try:
+            with open(self.log_path, "rb") as f:
+                f.seek(max(0, f.seek(0, os.SEEK_END) - 64 * 1024))
+                text = f.read().decode(errors="replace")
+        except OSError:
+            return []
+        return [line for line in text.splitlines() if line.strip()][-lines:]
+
 
 class RunStats:
     """What the supervisor hears on ``stats/**``: episode results and the latest learner/replay stats."""
@@ -117,16 +135,17 @@ class RunStats:
     def on_stats(self, role: str, ident: str, data: dict[str, Any]) -> None:
         with self.lock:
             self.latest[f"{role}/{ident}"] = data
-            if role == "actor" and "success" in data:
+            if role == "actor" and ActorStat.SUCCESS in data:
+                success = bool(data[ActorStat.SUCCESS])
                 self.episodes += 1
-                self.successes += int(bool(data["success"]))
-                self.recent.append(float(bool(data["success"])))
+                self.successes += int(success)
+                self.recent.append(float(success))
                 self.curve.append(
                     {
                         "wall_s": round(time.monotonic() - self.t0, 2),
                         "episodes": self.episodes,
                         "success_rate_window": sum(self.recent) / len(self.recent),
-                        "policy_version": data.get("policy_version", -1),
+                        "policy_version": data.get(ActorStat.POLICY_VERSION, -1),
                     }
                 )
 
@@ -144,18 +163,20 @@ class RunStats:
             }
 
 
-def _role_argv(command: str, config_path: Path, run_dir: Path | None = None) -> list[str]:
-    where = ["--run-dir", str(run_dir)] if run_dir is not None else []
-    return [sys.executable, "-m", "common.cli", command, "--config", str(config_path), *where]
+def _role_argv(command: str, run_dir: RunDir) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "common.cli",
+        command,
+        "--config",
+        str(run_dir.config),
+        "--run-dir",
+        str(run_dir.root),
+    ]
 
 
-def _latest_checkpoint(run_dir: Path) -> Path | None:
-    """The learner's checkpoint (``learner.service`` writes ``<run dir>/learner.ckpt`` atomically)."""
-    ckpt = run_dir / "learner.ckpt"
-    return ckpt if ckpt.is_file() else None
-
-
-def _open_hub(cfg: Config, port: int):  # noqa: ANN202 - zenoh.Session
+def _open_hub(cfg: Config, port: int) -> zenoh.Session:
     from common.config import TransportConfig
     from common.transport import open_session
 
@@ -170,27 +191,25 @@ def _open_hub(cfg: Config, port: int):  # noqa: ANN202 - zenoh.Session
     )
 
 
-def prepare_run(cfg: Config, run_dir: Path, hub_port: int) -> Path:
+def prepare_run(cfg: Config, run_dir: RunDir, hub_port: int) -> Path:
     """Write the config every role reads: this run's, with transport pointed at the supervisor's hub."""
-    run_dir.mkdir(parents=True, exist_ok=True)
+    run_dir.create()
     data = cfg.to_dict()
     data["transport"]["mode"] = "peer"
     data["transport"]["connect"] = [f"tcp/127.0.0.1:{hub_port}"]
     data["transport"]["listen"] = []
-    data["replay"]["storage_dir"] = data["replay"]["storage_dir"] or str(run_dir / "replay")
-    path = run_dir / "config.yaml"
-    path.write_text(yaml.safe_dump(json.loads(json.dumps(data)), sort_keys=False))
-    (run_dir / "zenoh_endpoint").write_text(f"tcp/127.0.0.1:{hub_port}\n")
-    return path
+    data["replay"]["storage_dir"] = data["replay"]["storage_dir"] or str(run_dir.replay)
+    run_dir.config.write_text(yaml.safe_dump(json.loads(json.dumps(data)), sort_keys=False))
+    run_dir.endpoint.write_text(f"tcp/127.0.0.1:{hub_port}\n")
+    return run_dir.config
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="asrse3 train", description="run replay, learner and actors on this host"
     )
-    p.add_argument("--config", required=True, help="run config YAML (deploy/configs/*.yaml)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
-    p.add_argument("--actors", type=int, help="number of actor processes (actor.count)")
+    add_config_args(p, required=True)
+    p.add_argument("--actors", type=int, help="number of actor processes (actor.count, at least 1)")
     p.add_argument("--episodes", type=int, default=0, help="stop after this many self-play episodes in total")
     p.add_argument("--minutes", type=float, default=0.0, help="stop after this much wall time")
     p.add_argument("--run-dir", help="run folder (default <run.out_dir>/<run.name>)")
@@ -201,8 +220,7 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def train_main(argv: list[str] | None = None) -> int:
-    args = _parse(list(argv or []))
+def _effective_config(args: argparse.Namespace) -> Config:
     overrides = list(args.set)
     if args.actors is not None:
         overrides.append(f"actor.count={args.actors}")
@@ -212,30 +230,42 @@ def train_main(argv: list[str] | None = None) -> int:
         overrides += ["viz.enabled=true", f"viz.connect={VIEWER_GRPC}"]
     elif args.rerun_save:
         overrides += ["viz.enabled=true", f"viz.save={Path(args.rerun_save).resolve()}"]
-    cfg = load_config(args.config, overrides)
-    if cfg.replay.expert_path and not Path(cfg.replay.expert_path).is_file():
-        raise SystemExit(
-            f"asrse3 train: expert dataset '{cfg.replay.expert_path}' does not exist; make it with "
-            f"`asrse3 expert --task {cfg.env.task} --action-space {cfg.env.action_space} --out FILE`"
-        )
-    run_dir = Path(args.run_dir or Path(cfg.run.out_dir) / cfg.run.name).resolve()
+    return load_config(args.config, overrides)
+
+
+def check_run(cfg: Config, run_dir: RunDir, episodes: int, minutes: float) -> None:
+    """Everything ``asrse3 train`` can refuse before it starts a role: the budget, the actor count, and each
+    role's own check (``common.cli.ROLE_CHECKS``: task name, expert dataset, model vs checkpoint)."""
+    if cfg.actor.count < 1:
+        raise UsageError(f"--actors / actor.count must be at least 1, got {cfg.actor.count}")
+    if episodes < 0 or minutes < 0:
+        raise UsageError(f"--episodes and --minutes must be >= 0, got {episodes} and {minutes}")
+    for check in ROLE_CHECKS.values():
+        resolve(check)(cfg, run_dir)
+
+
+@command("asrse3 train")
+def train_main(argv: list[str] | None = None) -> int:
+    args = _parse(list(argv or []))
+    cfg = _effective_config(args)
+    run_dir = RunDir(RunDir.for_config(cfg, args.run_dir).root.resolve())
+    check_run(cfg, run_dir, args.episodes, args.minutes)
     hub_port = free_port()
-    config_path = prepare_run(cfg, run_dir, hub_port)
+    prepare_run(cfg, run_dir, hub_port)
     viewer = None
     if args.viewer:
         rerun = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
         viewer = subprocess.Popen([rerun], stdin=subprocess.DEVNULL, start_new_session=True)
-    return Supervisor(cfg, run_dir, config_path, hub_port, args.episodes, args.minutes, args.json).run(viewer)
+    return Supervisor(cfg, run_dir, hub_port, args.episodes, args.minutes, args.json).run(viewer)
 
 
 class Supervisor:
-    """Starts, watches, restarts and stops the roles of one run."""
+    """Starts, watches, restarts and stops the roles of one run; its outcome is a ``RunOutcome``."""
 
     def __init__(
         self,
         cfg: Config,
-        run_dir: Path,
-        config_path: Path,
+        run_dir: RunDir,
         hub_port: int,
         episodes: int,
         minutes: float,
@@ -243,50 +273,58 @@ class Supervisor:
     ) -> None:
         self.cfg, self.run_dir, self.hub_port = cfg, run_dir, hub_port
         self.budget_episodes, self.budget_s, self.as_json = episodes, minutes * 60.0, as_json
-        logs = run_dir / "logs"
-        self.replay = Role("replay", _role_argv("replay", config_path), logs / "replay.log")
-        self.learner = Role("learner", _role_argv("learner", config_path, run_dir), logs / "learner.log")
+        self.replay = Role("replay", _role_argv("replay", run_dir), run_dir.log("replay"))
+        self.learner = Role("learner", _role_argv("learner", run_dir), run_dir.log("learner"))
         self.actors = [
             Role(
                 f"actor-{i}",
-                _role_argv("actor", config_path, run_dir) + ["--id", str(i)],
-                logs / f"actor-{i}.log",
+                _role_argv("actor", run_dir) + ["--id", str(i)],
+                run_dir.log(f"actor-{i}"),
                 nice=ACTOR_NICE,
             )
             for i in range(cfg.actor.count)
         ]
         self.stats = RunStats()
-        self.stop = threading.Event()
-        self.reason = ""
+        self.stop = Stop()
         # A rerun into the same folder continues the run: the replay restores its log, the learner resumes
         # from its checkpoint, and every actor starts past its last incarnation (the replay ignores
         # transitions of an (actor, incarnation, seq) it already holds, so reusing one would lose data).
-        self.incarnations_path = run_dir / "incarnations.json"
-        path = self.incarnations_path
+        path = run_dir.incarnations
         self.incarnations: dict[str, int] = json.loads(path.read_text()) if path.is_file() else {}
         for role in self.actors:
             if role.name in self.incarnations:
                 role.incarnation = int(self.incarnations[role.name]) + 1
-        if _latest_checkpoint(run_dir) is not None:
+        if run_dir.checkpoint.is_file():
             print(
-                f"asrse3 train: continuing the run in {run_dir} (use another --run-dir for a new one)",
+                f"asrse3 train: continuing the run in {run_dir.root} (use another --run-dir for a new one)",
                 file=sys.stderr,
             )
 
+    @property
+    def roles(self) -> list[Role]:
+        return [self.replay, self.learner, *self.actors]
+
     def _extra(self, role: Role) -> list[str]:
-        if role.name.startswith("actor"):
+        if role in self.actors:
             return ["--incarnation", str(role.incarnation)]
-        if role is self.learner and (ckpt := _latest_checkpoint(self.run_dir)):
-            return ["--resume", str(ckpt)]
+        if role is self.learner and self.run_dir.checkpoint.is_file():
+            return ["--resume", str(self.run_dir.checkpoint)]
         return []
 
     def _start(self, role: Role) -> None:
         role.start(self._extra(role))
         if role in self.actors:
             self.incarnations[role.name] = role.incarnation
-            tmp = self.incarnations_path.with_suffix(".tmp")
+            path = self.run_dir.incarnations
+            tmp = path.with_suffix(".tmp")
             tmp.write_text(json.dumps(self.incarnations))
-            os.replace(tmp, self.incarnations_path)
+            os.replace(tmp, path)
+
+    def _give_up(self, role: Role, code: int, why: str) -> None:
+        """Stop the run because ``role`` cannot go on; its log's last lines say why."""
+        tail = "\n".join(f"    {line}" for line in role.log_tail())
+        print(f"asrse3 train: {role.name} {why}; the end of {role.log_path}:\n{tail}", file=sys.stderr)
+        self.stop.request(RunOutcome.FAILED, f"{role.name} {why} (last exit {code}); see {role.log_path}")
 
     def _watch(self, role: Role) -> bool:
         """Restart ``role`` if it died; False when it exited cleanly or gave up."""
@@ -294,78 +332,79 @@ class Supervisor:
         if code is None:
             return True
         role.exit_codes.append(code)
-        if code == 0 or self.stop.is_set():
+        if RunOutcome.from_exit_code(code) is not RunOutcome.FAILED or self.stop.is_set():
+            return False
+        if code == EXIT_USAGE:  # it refused its input: a restart would refuse it again
+            self._give_up(role, code, "refused its configuration")
             return False
         if role.restarts >= MAX_RESTARTS:
-            self.reason = (
-                f"{role.name} died {role.restarts + 1} times (last exit {code}); see {role.log_path}"
-            )
-            self.stop.set()
+            self._give_up(role, code, f"died {role.restarts + 1} times")
             return False
         role.restarts += 1
         role.incarnation += 1
+        cause = (role.log_tail(1) or ["(empty log)"])[0]
         print(
-            f"asrse3 train: {role.name} exited with {code}; restarting (incarnation {role.incarnation})",
+            f"asrse3 train: {role.name} exited with {code}: {cause}; restarting (incarnation {role.incarnation})",
             file=sys.stderr,
         )
         self._start(role)
         return True
 
-    def run(self, viewer: subprocess.Popen | None = None) -> int:
+    def _check_budget(self, learner_running: bool, actors_running: list[bool], elapsed: float) -> None:
+        """Stop with ``FINISHED`` when a budget is spent or the learner / all actors finished their work."""
+        episodes = self.stats.snapshot()["episodes"]
+        finished = RunOutcome.FINISHED
+        if self.budget_episodes and episodes >= self.budget_episodes:
+            self.stop.request(finished, f"episode budget reached ({episodes})")
+        elif self.budget_s and elapsed >= self.budget_s:
+            self.stop.request(finished, f"time budget reached ({elapsed / 60:.1f} min)")
+        elif not learner_running and self.learner.exit_codes[-1:] == [0]:
+            self.stop.request(finished, "learner finished")
+        elif self.actors and not any(actors_running) and all(a.exit_codes[-1:] == [0] for a in self.actors):
+            self.stop.request(finished, "actors finished their episodes")
+
+    def _tick(self, progress: Progress, t0: float) -> None:
+        self._watch(self.replay)
+        learner_running = self._watch(self.learner)
+        actors_running = [self._watch(a) for a in self.actors]
+        snap = self.stats.snapshot()
+        elapsed = time.monotonic() - t0
+        learner = snap["learner"]
+        progress.update(
+            snap["episodes"] if self.budget_episodes else int(elapsed),
+            episodes=snap["episodes"],
+            success=round(snap["success_rate_window"], 3),
+            step=learner.get(LearnerStat.STEP, 0),
+            phase=learner.get(LearnerStat.PHASE, "-"),
+            version=learner.get(LearnerStat.VERSION, 0),
+        )
+        if not self.stop.is_set():
+            self._check_budget(learner_running, actors_running, elapsed)
+
+    def _subscribe_stats(self, hub: zenoh.Session) -> zenoh.Subscriber:
         from common.wire import WireError, decode_stats
 
-        hub = _open_hub(self.cfg, self.hub_port)
-        keys = Keys(self.cfg.run.name)
-
-        def on_sample(sample: Any) -> None:
+        def on_sample(sample: zenoh.Sample) -> None:
             try:
                 st = decode_stats(bytes(sample.payload.to_bytes()))
             except WireError:
                 return
             self.stats.on_stats(st.role, st.ident, st.data)
 
-        sub = hub.declare_subscriber(keys.stats_all, on_sample)
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(
-                sig, lambda *_: (setattr(self, "reason", self.reason or "interrupted"), self.stop.set())
-            )
+        return hub.declare_subscriber(Keys(self.cfg.run.name).stats_all, on_sample)
+
+    def run(self, viewer: subprocess.Popen | None = None) -> int:
+        hub = _open_hub(self.cfg, self.hub_port)
+        sub = self._subscribe_stats(hub)
+        install_stop_signals(self.stop)
         t0 = time.monotonic()
         total = self.budget_episodes or max(1, int(self.budget_s))
         progress = Progress("train", total, "episodes" if self.budget_episodes else "s", interval=5.0)
-        self._start(self.replay)
-        self._start(self.learner)
-        for actor in self.actors:
-            self._start(actor)
         try:
+            for role in self.roles:
+                self._start(role)
             while not self.stop.wait(0.5):
-                self._watch(self.replay)
-                learner_running = self._watch(self.learner)
-                actors_running = [self._watch(a) for a in self.actors]
-                snap = self.stats.snapshot()
-                elapsed = time.monotonic() - t0
-                learner = snap["learner"]
-                progress.update(
-                    snap["episodes"] if self.budget_episodes else int(elapsed),
-                    episodes=snap["episodes"],
-                    success=round(snap["success_rate_window"], 3),
-                    step=learner.get("step", 0),
-                    phase=learner.get("phase", "-"),
-                    version=learner.get("version", 0),
-                )
-                if self.budget_episodes and snap["episodes"] >= self.budget_episodes:
-                    self.reason = f"episode budget reached ({snap['episodes']})"
-                elif self.budget_s and elapsed >= self.budget_s:
-                    self.reason = f"time budget reached ({elapsed / 60:.1f} min)"
-                elif not learner_running and self.learner.exit_codes and self.learner.exit_codes[-1] == 0:
-                    self.reason = "learner finished"
-                elif (
-                    self.actors
-                    and not any(actors_running)
-                    and all(a.exit_codes[-1:] == [0] for a in self.actors)
-                ):
-                    self.reason = "actors finished their episodes"
-                if self.reason:
-                    self.stop.set()
+                self._tick(progress, t0)
         finally:
             self._shutdown()
             sub.undeclare()
@@ -391,15 +430,16 @@ class Supervisor:
                     role.signal(signal.SIGKILL)
                     role.proc.wait()
 
-    def _summarise(self, seconds: float) -> int:
+    def _summary(self, seconds: float) -> dict[str, Any]:
         snap = self.stats.snapshot()
-        roles = [self.replay, self.learner, *self.actors]
-        for role in roles:
+        for role in self.roles:
             if role.proc is not None and len(role.exit_codes) < role.restarts + 1:
                 role.exit_codes.append(role.proc.returncode)
-        summary = {
-            "run_dir": str(self.run_dir),
-            "stop_reason": self.reason or "stopped",
+        outcome = self.stop.outcome or RunOutcome.STOPPED
+        return {
+            "run_dir": str(self.run_dir.root),
+            "outcome": outcome,
+            "stop_reason": self.stop.reason or outcome.value,
             "seconds": round(seconds, 1),
             "episodes": snap["episodes"],
             "success_rate": snap["success_rate"],
@@ -407,23 +447,26 @@ class Supervisor:
             "episodes_per_s": snap["episodes"] / seconds if seconds > 0 else 0.0,
             "learner": snap["learner"],
             "replay": snap["replay"],
-            "restarts": {r.name: r.restarts for r in roles},
-            "exit_codes": {r.name: r.exit_codes for r in roles},
+            "restarts": {r.name: r.restarts for r in self.roles},
+            "exit_codes": {r.name: r.exit_codes for r in self.roles},
             "curve": snap["curve"],
         }
-        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
-        failed = self.reason.startswith(tuple(r.name for r in roles)) and "died" in self.reason
-        short = {k: v for k, v in summary.items() if k not in ("curve", "learner", "replay")}
+
+    def _summarise(self, seconds: float) -> int:
+        """Write ``summary.json``, print the short summary; the exit code is the run outcome's."""
+        summary = self._summary(seconds)
+        self.run_dir.summary.write_text(json.dumps(summary, indent=1, default=str))
         print(
-            f"asrse3 train: {summary['stop_reason']}; summary in {self.run_dir / 'summary.json'}",
+            f"asrse3 train: {summary['outcome']}: {summary['stop_reason']}; summary in {self.run_dir.summary}",
             file=sys.stderr,
         )
         if self.as_json:
+            short = {k: v for k, v in summary.items() if k not in ("curve", "learner", "replay")}
             print(json.dumps(short, default=str))
         else:
             print(
-                f"episodes {snap['episodes']}  success {snap['success_rate']:.3f} "
-                f"(last 100: {snap['success_rate_window']:.3f})  learner step {snap['learner'].get('step', 0)}  "
-                f"{seconds / 60:.1f} min"
+                f"episodes {summary['episodes']}  success {summary['success_rate']:.3f} "
+                f"(last 100: {summary['success_rate_last_100']:.3f})  "
+                f"learner step {summary['learner'].get(LearnerStat.STEP, 0)}  {seconds / 60:.1f} min"
             )
-        return 1 if failed or not math.isfinite(seconds) else 0
+        return RunOutcome(summary["outcome"]).exit_code

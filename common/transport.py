@@ -22,14 +22,15 @@ import json
 import logging
 import queue
 import random
-import signal
-import threading
+import socket
 import time
 from dataclasses import dataclass
 from typing import Any
 
 import zenoh
 
+from common.cli import command
+from common.errors import TransportError
 from common.keys import Keys
 from common.wire import BatchMessage, Retry, WireSpec, decode_sample_reply, encode_sample_request
 
@@ -62,8 +63,23 @@ def zenoh_config(transport_cfg: Any) -> zenoh.Config:
 
 
 def open_session(transport_cfg: Any) -> zenoh.Session:
-    """Open a zenoh session for this process (see the module docstring for the settings)."""
-    return zenoh.open(zenoh_config(transport_cfg))
+    """Open a zenoh session for this process (see the module docstring for the settings); a ``TransportError``
+    names the endpoints when zenoh refuses them (a port in use, a malformed endpoint)."""
+    conf = zenoh_config(transport_cfg)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise TransportError(
+            f"cannot open a zenoh {transport_cfg.mode} session (listen {list(transport_cfg.listen)}, connect "
+            f"{list(transport_cfg.connect)}): {exc}; check transport.listen / transport.connect"
+        ) from exc
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now (for a loopback listen endpoint)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 @dataclass
@@ -230,17 +246,11 @@ def declare_alive(session: zenoh.Session, keys: Keys, role: str, ident: str | in
     return session.liveliness().declare_token(keys.alive(role, ident))
 
 
-def wait_for_stop(stop: threading.Event) -> None:
-    """Set ``stop`` on SIGINT/SIGTERM (main thread only) and wait for it."""
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    while not stop.wait(0.5):
-        pass
-
-
+@command("asrse3 router")
 def router_main(argv: list[str] | None = None) -> int:
     """``asrse3 router --listen tcp/0.0.0.0:7447 [--connect E ...]``: a Zenoh router in this process."""
     from common.config import TransportConfig
+    from common.runtime import Stop, install_stop_signals, setup_logging
 
     parser = argparse.ArgumentParser(prog="asrse3 router", description="run a Zenoh router in-process")
     parser.add_argument(
@@ -255,10 +265,11 @@ def router_main(argv: list[str] | None = None) -> int:
         connect=args.connect,
         shared_memory=not args.no_shm,
     )
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    setup_logging()
+    stop = install_stop_signals(Stop())
     session = open_session(tcfg)
     log.info("zenoh router %s listening on %s", session.zid(), ", ".join(tcfg.listen))
-    stop = threading.Event()
-    wait_for_stop(stop)
+    while not stop.wait(0.5):
+        pass
     session.close()
-    return 0
+    return stop.outcome.exit_code

@@ -206,8 +206,12 @@ class Policy:
         return ActResult(actions.cpu().numpy(), q_values, explored)
 
     def weights(self) -> dict[str, np.ndarray]:
-        """The online networks' tensors as contiguous fp32 numpy arrays (for the weights message)."""
-        return {k: v.detach().float().cpu().contiguous().numpy() for k, v in self.nets.state_dict().items()}
+        """A snapshot of the online networks: private fp32, C-contiguous CPU copies of their tensors (never
+        views of the live parameters, so it can be encoded on another thread while training goes on)."""
+        return {
+            k: v.detach().to("cpu", torch.float32).clone(memory_format=torch.contiguous_format).numpy()
+            for k, v in self.nets.state_dict().items()
+        }
 
     def load_weights(self, tensors: Mapping[str, np.ndarray | torch.Tensor], arch: str | None = None) -> None:
         """Replace the online weights; ``arch`` (the message's hash), when given, must equal this policy's."""

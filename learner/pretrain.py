@@ -14,13 +14,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from common.config import Config
+from common.dataset import DatasetError
+from common.errors import UsageError
 from common.progress import Progress
+from common.transition import TransitionBatch
 from learner.agent import Agent
-from learner.batches import ExpertBatches, load_expert
+from learner.batches import ExpertBatches, Prefetcher, load_expert
 from learner.checkpoint import CheckpointError, load_checkpoint, restore_rng, save_checkpoint
+from learner.training import Trainer, configure_torch
 
 PROGRESS_TERMS = ("loss", "td_error")
 
@@ -31,11 +33,48 @@ def _progress_fields(metrics: dict[str, float]) -> dict[str, float]:
     return out
 
 
-def configure_torch(cfg: Config) -> None:
-    """Thread count (``learner.threads``) and the torch seed (``run.seed``), so initial weights repeat."""
-    if cfg.learner.threads > 0:
-        torch.set_num_threads(cfg.learner.threads)
-    torch.manual_seed(cfg.run.seed)
+def _resume(agent: Agent, out: Path, cfg: Config, expert: str | Path, rows: int) -> None:
+    ckpt = load_checkpoint(out, cfg, agent.device)
+    if ckpt.extra.get("expert_rows") not in (None, rows):
+        raise CheckpointError(
+            f"checkpoint '{out}' was trained on {ckpt.extra['expert_rows']} expert transitions, "
+            f"'{expert}' holds {rows}: resuming would not continue the same run"
+        )
+    agent.load_state_dict(ckpt.agent)
+    restore_rng(ckpt.rng)
+
+
+def _load_dataset(cfg: Config, expert: str | Path) -> tuple[dict[str, Any], TransitionBatch]:
+    header, data = load_expert(expert)
+    if header["action_space"] != cfg.env.action_space:
+        raise DatasetError(
+            f"expert dataset '{expert}' is for action space {header['action_space']!r}, "
+            f"the config says env.action_space={cfg.env.action_space!r}"
+        )
+    return header, data
+
+
+def _train(
+    trainer: Trainer,
+    prefetcher: Prefetcher[TransitionBatch],
+    steps: int,
+    stop: threading.Event,
+    bar: Progress | None,
+) -> None:
+    """Train on the prefetched batches up to ``steps`` (or a stop); batch k must come for agent step k."""
+    agent = trainer.agent
+    try:
+        while agent.step < steps and not stop.is_set():
+            item = prefetcher.get(timeout=0.5)
+            if item is None:
+                continue
+            k, batch = item
+            assert k == agent.step, (k, agent.step)
+            metrics = trainer.train_step(batch)
+            if bar is not None:
+                bar.update(agent.step, **_progress_fields(metrics))
+    finally:
+        prefetcher.close()
 
 
 def pretrain(
@@ -50,58 +89,28 @@ def pretrain(
     """Train ``steps`` gradient steps in total (counting those already in a resumed checkpoint) and write
     the checkpoint ``out``. Returns a summary (steps, steps/s, last metrics, interrupted)."""
     if steps < 0:
-        raise ValueError(f"--steps must be >= 0, got {steps}")
+        raise UsageError(f"--steps must be >= 0, got {steps}")
     configure_torch(cfg)
-    header, data = load_expert(expert)
-    if header["action_space"] != cfg.env.action_space:
-        raise ValueError(
-            f"expert dataset '{expert}' is for action space {header['action_space']!r}, "
-            f"the config says env.action_space={cfg.env.action_space!r}"
-        )
-    agent = Agent(cfg)
-    out = Path(out)
+    header, data = _load_dataset(cfg, expert)
+    agent, out = Agent(cfg), Path(out)
     dataset_id = {"expert_rows": len(data), "expert_task": header["task"]}
     if resume:
-        ckpt = load_checkpoint(out, cfg, agent.device)
-        if ckpt.extra.get("expert_rows") not in (None, len(data)):
-            raise CheckpointError(
-                f"checkpoint '{out}' was trained on {ckpt.extra['expert_rows']} expert transitions, "
-                f"'{expert}' holds {len(data)}: resuming would not continue the same run"
-            )
-        agent.load_state_dict(ckpt.agent)
-        restore_rng(ckpt.rng)
-    start = agent.step
-    source = ExpertBatches(data, cfg.learner.batch_size, cfg.run.seed)
-    prefetcher = source.prefetch(start, max(cfg.learner.prefetch, 1))
-    bar = Progress("pretrain", steps, "steps") if progress else None
-    stop = stop or threading.Event()
-    metrics: dict[str, float] = {}
-    t0 = last_ckpt = time.monotonic()
+        _resume(agent, out, cfg, expert, len(data))
+    start, t0 = agent.step, time.monotonic()
 
     def checkpoint() -> None:
         save_checkpoint(out, cfg, agent.state_dict(), {"step": agent.step, "phase": "pretrain"}, dataset_id)
 
-    try:
-        while agent.step < steps and not stop.is_set():
-            item = prefetcher.get(timeout=0.5)
-            if item is None:
-                continue
-            k, batch = item
-            assert k == agent.step, (k, agent.step)
-            metrics = agent.update(batch)
-            if bar is not None:
-                bar.update(agent.step, **_progress_fields(metrics))
-            if time.monotonic() - last_ckpt >= cfg.learner.checkpoint_seconds:
-                checkpoint()
-                last_ckpt = time.monotonic()
-    finally:
-        prefetcher.close()
+    trainer = Trainer(agent, checkpoint, cfg.learner.checkpoint_seconds)
+    bar = Progress("pretrain", steps, "steps") if progress else None
+    batches = ExpertBatches(data, cfg.learner.batch_size, cfg.run.seed)
+    prefetcher = batches.prefetch(start, max(cfg.learner.prefetch, 1))
+    _train(trainer, prefetcher, steps, stop or threading.Event(), bar)
     checkpoint()
-    elapsed = time.monotonic() - t0
+    elapsed, done = time.monotonic() - t0, agent.step - start
     if bar is not None:
-        bar.update(agent.step, force=True, **_progress_fields(metrics))
+        bar.update(agent.step, force=True, **_progress_fields(trainer.metrics))
         bar.close()
-    done = agent.step - start
     return {
         "checkpoint": str(out),
         "step": agent.step,
@@ -109,6 +118,6 @@ def pretrain(
         "seconds": elapsed,
         "steps_per_s": done / elapsed if elapsed > 0 else 0.0,
         "expert_transitions": len(data),
-        "metrics": metrics,
+        "metrics": trainer.metrics,
         "interrupted": agent.step < steps,
     }

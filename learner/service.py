@@ -13,9 +13,12 @@ makes the prefetch thread wait, so the learner slows instead of oversampling), `
   (newest published version − the policy version of the self-play rows in the batch), replay retries;
 - log the loss terms and TD error to Rerun (``common.viz``; asynchronous, so it does not slow the loop).
 
-It holds the liveliness token ``alive/learner/0`` and stops on SIGINT/SIGTERM (the CLI sets ``stop``), on a
-``control`` message ``stop`` (target ``*`` or ``learner``), or after ``learner.total_steps`` when that is
-positive; ``pause`` / ``resume`` control messages hold and release training (weights stay served).
+Each step is ``learner.training.Trainer.train_step`` (the one pretraining uses); the cadences (stats,
+checkpoint, weights) are ``common.runtime.Periodic`` timers declared once, in the constructor. It holds the
+liveliness token ``alive/learner/0`` and stops on SIGINT/SIGTERM (``common.runtime``), on a ``control``
+message ``stop`` (target ``*``, ``learner`` or ``learner/0``), or after ``learner.total_steps`` when that is
+positive (outcome ``finished``); ``pause`` / ``resume`` control messages hold and release training (weights
+stay served).
 """
 
 from __future__ import annotations
@@ -27,40 +30,24 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 import zenoh
 
 from common.config import Config
 from common.keys import Keys
-from common.transport import DataPublisher, QueueQueryable, QueueSubscriber, declare_alive, open_session
+from common.rundir import RunDir
+from common.runtime import Periodic, RoleRuntime, Service, Stop
+from common.statkeys import LearnerStat
+from common.transport import DataPublisher, QueueQueryable
 from common.viz import Viz
-from common.wire import (
-    SELFPLAY_TABLE,
-    BatchMessage,
-    WireError,
-    WireSpec,
-    decode_control,
-    encode_stats,
-    encode_weights,
-)
+from common.wire import SELFPLAY_TABLE, BatchMessage, WireSpec, encode_weights
 from learner.agent import Agent
-from learner.batches import ReplayBatches
+from learner.batches import Prefetcher, ReplayBatches
 from learner.checkpoint import load_checkpoint, restore_rng, save_checkpoint
-from learner.pretrain import configure_torch
+from learner.training import Trainer, configure_torch
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_NAME = "learner.ckpt"
 STATS_SECONDS = 1.0
-
-
-def snapshot_weights(agent: Agent) -> dict[str, np.ndarray]:
-    """Private fp32, C-contiguous CPU copies of the online networks' tensors (safe to encode on a thread
-    while training goes on)."""
-    return {
-        k: v.detach().to("cpu", torch.float32).clone(memory_format=torch.contiguous_format).numpy()
-        for k, v in agent.nets.state_dict().items()
-    }
 
 
 class WeightsServer:
@@ -123,186 +110,163 @@ class WeightsServer:
         self._pub.close()
 
 
-class LearnerService:
-    """The learner process's state; ``run(stop)`` trains until stopped and returns a summary."""
+class LearnerService(Service):
+    """The learner process: agent, weights server and runtime, opened in the constructor (a failure there
+    closes what was opened); ``run()`` trains until stopped, closes everything and returns a summary."""
 
     def __init__(
         self,
         cfg: Config,
-        run_dir: str | Path,
+        run_dir: RunDir | str | Path,
         resume: str | Path | None = None,
         session: zenoh.Session | None = None,
+        stop: Stop | None = None,
     ) -> None:
         configure_torch(cfg)
-        self.cfg = cfg
-        self.run_dir = Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.checkpoint_path = self.run_dir / CHECKPOINT_NAME
-        self.keys = Keys(cfg.run.name)
+        self.cfg, lc = cfg, cfg.learner
+        self.run_dir = (run_dir if isinstance(run_dir, RunDir) else RunDir(run_dir)).create()
+        self.checkpoint_path = self.run_dir.checkpoint
         self.spec = WireSpec.from_config(cfg)
         self.agent = Agent(cfg)
         self.version = 0
-        self.samples = 0
+        self.trainer = Trainer(self.agent, self.checkpoint, lc.checkpoint_seconds)
         if resume:
-            ckpt = load_checkpoint(resume, cfg, self.agent.device)
-            self.agent.load_state_dict(ckpt.agent)
-            restore_rng(ckpt.rng)
-            self.version = int(ckpt.counters.get("version", 0))
-            self.samples = int(ckpt.counters.get("samples", 0))
-            log.info("resumed from %s at step %d, weights version %d", resume, self.agent.step, self.version)
-        self._own_session = session is None
-        self.session = session or open_session(cfg.transport)
-        self.stop = threading.Event()
-        self.paused = False
-        self.viz = Viz(
-            cfg.viz, cfg.run.name, "learner", level_names=[f"q{i + 1}" for i in range(self._levels)]
-        )
-        self.metrics: dict[str, float] = {}
+            self._resume(resume)
         self.policy_lag = 0.0
+        self.runtime = RoleRuntime(cfg, "learner", 0, stop=stop, session=session)
+        rt = self.runtime
+        with rt.guard():
+            levels = [f"q{i + 1}" for i in range(len(self.agent.nets.spec.levels))]
+            self.viz = rt.enter(Viz(cfg.viz, cfg.run.name, "learner", level_names=levels))
+            self.source = ReplayBatches(
+                rt.session, rt.keys, self.spec, lc.batch_size, lc.pretrain_steps, timeout=5.0
+            )
+            self.weights = rt.enter(WeightsServer(rt.session, rt.keys, self.agent.arch, cfg.transport.zstd))
+            rt.announce()
+        self.stats_timer = Periodic(STATS_SECONDS)
+        self.weights_timer = Periodic(lc.weights_every, clock=lambda: self.agent.step)
 
-    @property
-    def _levels(self) -> int:
-        return len(self.agent.nets.spec.levels)
+    def _resume(self, path: str | Path) -> None:
+        ckpt = load_checkpoint(path, self.cfg, self.agent.device)
+        self.agent.load_state_dict(ckpt.agent)
+        restore_rng(ckpt.rng)
+        self.version = int(ckpt.counters.get("version", 0))
+        self.trainer.samples = int(ckpt.counters.get("samples", 0))
+        log.info("resumed from %s at step %d, weights version %d", path, self.agent.step, self.version)
 
     @property
     def phase(self) -> str:
         return "pretrain" if self.agent.step < self.cfg.learner.pretrain_steps else "selfplay"
 
+    @property
+    def paused(self) -> bool:
+        return self.runtime.control.paused
+
     def _counters(self) -> dict[str, Any]:
         return {
             "step": self.agent.step,
             "version": self.version,
-            "samples": self.samples,
+            "samples": self.trainer.samples,
             "phase": self.phase,
         }
 
     def checkpoint(self) -> Path:
         return save_checkpoint(self.checkpoint_path, self.cfg, self.agent.state_dict(), self._counters())
 
-    def _publish_weights(self, weights: WeightsServer) -> None:
+    def _publish_weights(self) -> None:
         self.version += 1
-        weights.submit(self.version, self.agent.step, snapshot_weights(self.agent))
-
-    def _on_control(self, payload: bytes) -> None:
-        try:
-            control = decode_control(payload)
-        except WireError as exc:
-            log.warning("ignored a bad control message: %s", exc)
-            return
-        if control.target not in ("*", "learner"):
-            return
-        if control.command == "stop":
-            log.info("stop requested over control")
-            self.stop.set()
-        else:
-            self.paused = control.command == "pause"
+        self.weights.submit(self.version, self.agent.step, self.agent.weights())
 
     def _track(self, reply: BatchMessage) -> None:
         selfplay = reply.table == SELFPLAY_TABLE
         if selfplay.any():
             self.policy_lag = float(self.version - reply.policy_version[selfplay].mean())
 
-    def _stats(self, source: ReplayBatches, rate: tuple[float, float], weights: WeightsServer) -> dict:
-        data: dict[str, Any] = {k: float(v) for k, v in self.metrics.items()}
-        data |= {
-            "step": self.agent.step,
-            "version": self.version,
-            "phase": self.phase,
-            "paused": self.paused,
-            "steps_per_s": rate[0],
-            "samples_per_s": rate[1],
-            "policy_lag": self.policy_lag,
-            "replay_retries": source.retries,
-            "replay_last_retry": source.last_retry,
-            "replay_timeouts": source.timeouts,
-            "weights_published": weights.published,
-            "weights_served": weights.served,
+    def _stats(self, steps_per_s: float) -> dict[str, Any]:
+        source, weights = self.source, self.weights
+        data: dict[str, Any] = {k: float(v) for k, v in self.trainer.metrics.items()}
+        return data | {
+            LearnerStat.STEP: self.agent.step,
+            LearnerStat.VERSION: self.version,
+            LearnerStat.PHASE: self.phase,
+            LearnerStat.PAUSED: self.paused,
+            LearnerStat.STEPS_PER_S: steps_per_s,
+            LearnerStat.SAMPLES_PER_S: steps_per_s * self.cfg.learner.batch_size,
+            LearnerStat.POLICY_LAG: self.policy_lag,
+            LearnerStat.REPLAY_RETRIES: source.retries,
+            LearnerStat.REPLAY_LAST_RETRY: source.last_retry,
+            LearnerStat.REPLAY_TIMEOUTS: source.timeouts,
+            LearnerStat.WEIGHTS_PUBLISHED: weights.published,
+            LearnerStat.WEIGHTS_SERVED: weights.served,
         }
-        return data
 
     def _log_viz(self) -> None:
-        m = self.metrics
+        m = self.trainer.metrics
         values = {f"learner/loss/{k.removeprefix('loss_')}": v for k, v in m.items() if k.startswith("loss_")}
         values["learner/loss/total"] = m["loss"]
         if "td_error" in m:
             values["learner/td_error"] = m["td_error"]
         self.viz.log_scalars("learner_step", self.agent.step, values)
 
-    def _done(self) -> bool:
+    def _finished(self) -> bool:
         total = self.cfg.learner.total_steps
-        return self.stop.is_set() or (total > 0 and self.agent.step >= total)
+        return total > 0 and self.agent.step >= total
 
-    def run(self, stop: threading.Event | None = None) -> dict[str, Any]:
-        """Train until ``stop`` (or the service's own stop) is set; write a final checkpoint; summary."""
-        if stop is not None:
-            self.stop = stop
-        lc = self.cfg.learner
-        source = ReplayBatches(
-            self.session, self.keys, self.spec, lc.batch_size, lc.pretrain_steps, timeout=5.0
-        )
-        weights = WeightsServer(self.session, self.keys, self.agent.arch, self.cfg.transport.zstd)
-        control = QueueSubscriber(self.session, self.keys.control)
-        stats_pub = DataPublisher(self.session, self.keys.stats("learner", 0), block=False)
-        token = declare_alive(self.session, self.keys, "learner", 0)
-        prefetcher = source.prefetch(self.agent.step, max(lc.prefetch, 2))
-        self._publish_weights(weights)
-        t0 = last_ckpt = last_stats = time.monotonic()
-        start_step, window = self.agent.step, (self.agent.step, time.monotonic())
+    def _publish_stats(self, window: list[float]) -> None:
+        """Stats with the step rate since the last stats (``window``: [step, time], updated in place)."""
+        now = time.monotonic()
+        steps_per_s = (self.agent.step - window[0]) / max(now - window[1], 1e-9)
+        self.runtime.publish_stats(self._stats(steps_per_s))
+        window[:] = [self.agent.step, now]
+
+    def _step(self, prefetcher: Prefetcher[BatchMessage]) -> None:
+        """One train step on the next prefetched batch, and the weights publish when it is due."""
+        item = prefetcher.get(timeout=0.1)
+        if item is None:
+            return
+        _, reply = item
+        self.trainer.train_step(reply.batch)
+        self._track(reply)
+        self._log_viz()
+        if self.weights_timer.due():
+            self._publish_weights()
+
+    def run(self) -> dict[str, Any]:
+        """Train until stopped or ``learner.total_steps``; a final checkpoint, everything closed; summary."""
+        lc, rt = self.cfg.learner, self.runtime
+        start_step, t0 = self.agent.step, time.monotonic()
+        window = [float(start_step), t0]
         log.info(
-            "learner: run '%s' from step %d (%s), run dir %s",
+            "run '%s' from step %d (%s), run dir %s",
             self.cfg.run.name,
             start_step,
             self.phase,
-            self.run_dir,
+            self.run_dir.root,
         )
-        try:
-            while not self._done():
-                for _, payload in control.drain(16):
-                    self._on_control(payload)
-                now = time.monotonic()
-                if now - last_stats >= STATS_SECONDS:
-                    dt = max(now - window[1], 1e-9)
-                    steps_per_s = (self.agent.step - window[0]) / dt
-                    rate = (steps_per_s, steps_per_s * lc.batch_size)
-                    stats_pub.put(encode_stats("learner", 0, self._stats(source, rate, weights)))
-                    window, last_stats = (self.agent.step, now), now
-                if now - last_ckpt >= lc.checkpoint_seconds:
-                    self.checkpoint()
-                    last_ckpt = now
+        with self:
+            rt.stack.callback(self.checkpoint)  # the final checkpoint, after the prefetcher stopped
+            prefetcher = rt.enter(self.source.prefetch(self.agent.step, max(lc.prefetch, 2)))
+            self._publish_weights()
+            while not (self.stop.is_set() or self._finished()):
+                if self.stats_timer.due():
+                    self._publish_stats(window)
                 if self.paused:
                     self.stop.wait(0.1)
                     continue
-                item = prefetcher.get(timeout=0.1)
-                if item is None:
-                    continue
-                _, reply = item
-                self.metrics = self.agent.update(reply.batch)
-                self.samples += len(reply.batch)
-                self._track(reply)
-                self._log_viz()
-                if self.agent.step % lc.weights_every == 0:
-                    self._publish_weights(weights)
-        finally:
-            prefetcher.close()
-            path = self.checkpoint()
-            weights.close()
-            token.undeclare()
-            stats_pub.close()
-            control.close()
-            self.viz.close()
-            if self._own_session:
-                self.session.close()
-        elapsed = time.monotonic() - t0
-        steps = self.agent.step - start_step
-        log.info("learner: stopped at step %d after %d steps; checkpoint %s", self.agent.step, steps, path)
+                self._step(prefetcher)
+        elapsed, steps = time.monotonic() - t0, self.agent.step - start_step
+        log.info(
+            "stopped at step %d after %d steps; checkpoint %s", self.agent.step, steps, self.checkpoint_path
+        )
         return {
-            "checkpoint": str(path),
+            "outcome": rt.outcome(self._finished()),
+            "checkpoint": str(self.checkpoint_path),
             "step": self.agent.step,
             "steps_run": steps,
             "version": self.version,
-            "samples": self.samples,
+            "samples": self.trainer.samples,
             "seconds": elapsed,
             "steps_per_s": steps / elapsed if elapsed > 0 else 0.0,
-            "replay_retries": source.retries,
-            "weights_published": weights.published,
+            "replay_retries": self.source.retries,
+            "weights_published": self.weights.published,
         }

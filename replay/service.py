@@ -1,8 +1,10 @@
 """The replay service: ingest transitions over Zenoh, persist them, acknowledge them, serve sampled batches.
 
 Keys (``common.keys.Keys``): subscribes ``transitions/*``, publishes ``acks/<actor>``, answers the
-``sample`` queryable, publishes ``stats/replay/0`` every ``STATS_SECONDS``, holds the liveliness token
-``alive/replay/0`` and stops on a ``control`` message ``stop``.
+``sample`` queryable, publishes ``stats/replay/0`` every ``STATS_SECONDS`` (``common.statkeys.ReplayStat``),
+holds the liveliness token ``alive/replay/0`` and stops on SIGTERM/SIGINT or a ``control`` message ``stop``
+(``common.runtime``). Everything is opened in the constructor on the runtime's ``ExitStack`` (a failure there
+closes what was opened) and closed when ``run`` returns.
 
 Threads, none of which blocks a Zenoh callback (callbacks only enqueue):
 - ingest: drains the transition queue in rounds; each message is validated (``wire.decode_transition``
@@ -24,31 +26,34 @@ snapshots plus those records, and the insert counters come back with them. Rejec
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
 from collections import Counter, defaultdict
-from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import zenoh
 
 from common.config import Config
-from common.dataset import iter_dataset, scan_dataset
+from common.dataset import DatasetError, iter_dataset, scan_dataset
 from common.keys import Keys
-from common.transport import QueueQueryable, QueueSubscriber, declare_alive
+from common.rundir import RunDir
+from common.runtime import RoleRuntime, RunOutcome, Service, Stop
+from common.statkeys import ReplayStat
+from common.transport import QueueQueryable, QueueSubscriber
 from common.wire import (
     WireError,
     WireSpec,
-    decode_control,
     decode_sample_request,
     decode_transition,
     encode_ack,
     encode_batch,
     encode_retry,
-    encode_stats,
 )
+from replay.admission import Admission
 from replay.delivery import DUPLICATE, NEW_INCARNATION, STALE, Delivery
 from replay.ratelimit import RateLimiter
 from replay.segment_log import SegmentLog
@@ -59,10 +64,7 @@ log = logging.getLogger(__name__)
 STATS_SECONDS = 1.0
 INGEST_ROUND = 256  # messages per ingest round (one fsync and one ack per actor per round)
 RETRY_AFTER = 0.05  # seconds a refused learner is asked to wait
-
-
-def storage_dir(cfg: Config) -> Path:
-    return Path(cfg.replay.storage_dir or Path(cfg.run.out_dir) / cfg.run.name / "replay")
+FINAL_DRAIN_SECONDS = 2.0  # longest the ingest goes on after a stop, while transitions still arrive
 
 
 def check_dataset_header(header: dict[str, Any], spec: WireSpec, path: str) -> None:
@@ -74,20 +76,30 @@ def check_dataset_header(header: dict[str, Any], spec: WireSpec, path: str) -> N
     }
     for key, value in want.items():
         if key in header and header[key] != value:
-            raise ValueError(f"expert dataset '{path}': {key} is {header[key]!r}, this run needs {value!r}")
+            raise DatasetError(f"expert dataset '{path}': {key} is {header[key]!r}, this run needs {value!r}")
 
 
-class ReplayService:
-    """One replay process's state and threads; ``run()`` blocks until ``stop`` is set."""
+class ReplayService(Service):
+    """One replay process's state and threads; ``run()`` blocks until stopped and returns a summary."""
 
-    def __init__(self, cfg: Config, session: zenoh.Session, expert_path: str = "", seed: int = 0) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        session: zenoh.Session | None = None,
+        expert_path: str = "",
+        seed: int = 0,
+        *,
+        run_dir: RunDir | None = None,
+        stop: Stop | None = None,
+    ) -> None:
         self.cfg = cfg
-        self.session = session
-        self.keys = Keys(cfg.run.name)
         self.spec = WireSpec.from_config(cfg)
+        self.storage_dir = (run_dir or RunDir.for_config(cfg)).replay_storage(cfg)
         rc = cfg.replay
         expert_path = expert_path or rc.expert_path
         scan = scan_dataset(expert_path) if expert_path else None
+        if scan is not None:
+            check_dataset_header(scan.header, self.spec, expert_path)
         self.storage = ReplayStorage(
             self.spec,
             rc.selfplay_capacity,
@@ -95,27 +107,45 @@ class ReplayService:
             expert_capacity=max(1024, scan.rows if scan else 0),
         )
         self.limiter = RateLimiter(rc.min_size, rc.samples_per_insert, rc.spi_error)
+        self.admission = Admission(rc.sender_messages_per_s, rc.sender_bytes_per_s, rc.sender_burst_seconds)
         self.delivery = Delivery()
         self.rng = np.random.default_rng(seed)
-        self.stop = threading.Event()
         self.rejected: Counter[str] = Counter()
         self.duplicates = 0
         self.inserted = [0, 0]
         self.samples_served = 0
         self.retries = 0
         self.failure: BaseException | None = None
-        root = storage_dir(cfg)
-        self.logs = (
-            SegmentLog(root / "expert", rc.segment_bytes),
-            SegmentLog(root / "selfplay", rc.segment_bytes),
-        )
-        if scan is not None:
-            check_dataset_header(scan.header, self.spec, expert_path)
-            n = self.storage.add_expert_batches(batch for _, batch in iter_dataset(expert_path))
-            log.info("replay: loaded %d expert transitions from %s", n, expert_path)
-        self._restore()
-        for lg in self.logs:
-            lg.start(self._header())
+        with contextlib.ExitStack() as files:
+            self.logs = tuple(
+                files.enter_context(contextlib.closing(SegmentLog(self.storage_dir / name, rc.segment_bytes)))
+                for name in TABLE_NAMES
+            )
+            if scan is not None:
+                batches = (batch for _, batch in iter_dataset(expert_path, self.spec))
+                n = self.storage.add_expert_batches(batches)
+                log.info("loaded %d expert transitions from %s", n, expert_path)
+            self._restore()
+            for lg in self.logs:
+                lg.start(self._header())
+            self._open_runtime(cfg, session, stop, files.pop_all())
+
+    def _open_runtime(
+        self, cfg: Config, session: zenoh.Session | None, stop: Stop | None, files: contextlib.ExitStack
+    ) -> None:
+        """The Zenoh side; the segment logs (``files``) close with it, and with it if it fails."""
+        try:
+            self.runtime = RoleRuntime(cfg, "replay", 0, stop=stop, session=session)
+        except BaseException:
+            files.close()
+            raise
+        rt = self.runtime
+        rt.stack.enter_context(files)
+        self.session, self.keys = rt.session, rt.keys
+        with rt.guard():
+            self.transitions = rt.enter(QueueSubscriber(rt.session, rt.keys.transitions_all))
+            self.queryable = rt.enter(QueueQueryable(rt.session, rt.keys.sample))
+            rt.announce()
 
     # -- restore ----------------------------------------------------------------------------------------
     def _header(self) -> dict[str, Any]:
@@ -144,7 +174,7 @@ class ReplayService:
             log.info(
                 "replay: restored %s from %s in %.1f s (inserted so far: %s)",
                 restored,
-                storage_dir(self.cfg),
+                self.storage_dir,
                 time.monotonic() - t0,
                 dict(zip(TABLE_NAMES, self.inserted, strict=True)),
             )
@@ -179,6 +209,10 @@ class ReplayService:
         acks: dict[tuple[str, int], list[int]] = defaultdict(list)
         for key, data in items:
             sender = Keys.last_chunk(key)
+            refused = self.admission.admit(sender, len(data))
+            if refused:
+                self._reject(sender, "rate_limited", refused)
+                continue
             try:
                 msg = decode_transition(data, self.spec, keep_half=True)
             except WireError as exc:
@@ -207,14 +241,21 @@ class ReplayService:
         self.logs[SELFPLAY].prune(self.storage.selfplay.capacity)
         return acks
 
+    def _ingest_round(self, first: tuple[str, bytes], sub: QueueSubscriber) -> None:
+        acks = self.ingest([first, *sub.drain(INGEST_ROUND - 1)])
+        for (actor, incarnation), seqs in acks.items():
+            self.session.put(self.keys.acks(actor), encode_ack(actor, incarnation, seqs))
+
     def _ingest_loop(self, sub: QueueSubscriber) -> None:
         while not self.stop.is_set():
             first = sub.get(timeout=0.1)
-            if first is None:
-                continue
-            acks = self.ingest([first, *sub.drain(INGEST_ROUND - 1)])
-            for (actor, incarnation), seqs in acks.items():
-                self.session.put(self.keys.acks(actor), encode_ack(actor, incarnation, seqs))
+            if first is not None:
+                self._ingest_round(first, sub)
+        # Stopping: what is already on its way is still stored and acknowledged (for at most FINAL_DRAIN
+        # seconds), so actors stopped at the same moment can flush their outboxes instead of resending later.
+        deadline = time.monotonic() + FINAL_DRAIN_SECONDS
+        while time.monotonic() < deadline and (first := sub.get(timeout=0.5)) is not None:
+            self._ingest_round(first, sub)
 
     # -- sampling ---------------------------------------------------------------------------------------
     def build_batch(self, batch_size: int, phase: str) -> bytes | None:
@@ -269,74 +310,58 @@ class ReplayService:
     # -- stats / control --------------------------------------------------------------------------------
     def stats(self) -> dict[str, Any]:
         return {
-            "sizes": self.storage.sizes(),
-            "inserted": dict(zip(TABLE_NAMES, self.inserted, strict=True)),
-            "samples": self.samples_served,
-            "retries": self.retries,
-            "duplicates": self.duplicates,
-            "rejected": dict(self.rejected),
-            "samples_per_insert": self.limiter.ratio,
-            "frames": {t.name: t.frames_live for t in self.storage.tables},
-            "log_records": [lg.records for lg in self.logs],
+            ReplayStat.SIZES: self.storage.sizes(),
+            ReplayStat.INSERTED: dict(zip(TABLE_NAMES, self.inserted, strict=True)),
+            ReplayStat.SAMPLES: self.samples_served,
+            ReplayStat.RETRIES: self.retries,
+            ReplayStat.DUPLICATES: self.duplicates,
+            ReplayStat.REJECTED: dict(self.rejected),
+            ReplayStat.SAMPLES_PER_INSERT: self.limiter.ratio,
+            ReplayStat.FRAMES: {t.name: t.frames_live for t in self.storage.tables},
+            ReplayStat.LOG_RECORDS: [lg.records for lg in self.logs],
         }
 
     def _stats_loop(self) -> None:
-        key = self.keys.stats("replay", 0)
         last, last_t = (sum(self.inserted), self.samples_served), time.monotonic()
         while not self.stop.wait(STATS_SECONDS):
             now = time.monotonic()
             data = self.stats()
             dt = max(now - last_t, 1e-9)
-            data["insert_rate"] = (sum(self.inserted) - last[0]) / dt
-            data["sample_rate"] = (self.samples_served - last[1]) / dt
+            data[ReplayStat.INSERT_RATE] = (sum(self.inserted) - last[0]) / dt
+            data[ReplayStat.SAMPLE_RATE] = (self.samples_served - last[1]) / dt
             last, last_t = (sum(self.inserted), self.samples_served), now
-            self.session.put(
-                key, encode_stats("replay", 0, data), congestion_control=zenoh.CongestionControl.DROP
-            )
-
-    def _on_control(self, sample: zenoh.Sample) -> None:
-        try:
-            control = decode_control(sample.payload.to_bytes())
-        except WireError as exc:
-            log.warning("replay: ignored a bad control message: %s", exc)
-            return
-        if control.command == "stop" and control.target in ("*", "replay"):
-            log.info("replay: stop requested")
-            self.stop.set()
+            self.runtime.publish_stats(data)
 
     # -- lifetime ---------------------------------------------------------------------------------------
-    def _guarded(self, loop: Any, *args: Any) -> None:
+    def _guarded(self, loop: Callable[..., None], *args: Any) -> None:
         """Run a service loop; a bug in one stops the whole service instead of leaving it half alive."""
         try:
             loop(*args)
         except BaseException as exc:
-            log.exception("replay: %s failed; stopping", threading.current_thread().name)
+            log.exception("%s failed; stopping", threading.current_thread().name)
             self.failure = exc
-            self.stop.set()
+            self.stop.request(RunOutcome.FAILED, f"{threading.current_thread().name} failed")
 
-    def run(self) -> None:
-        """Declare the Zenoh entities, run the threads until ``stop`` is set, then close the logs."""
-        sub = QueueSubscriber(self.session, self.keys.transitions_all)
-        queryable = QueueQueryable(self.session, self.keys.sample)
-        control = self.session.declare_subscriber(self.keys.control, self._on_control)
-        token = declare_alive(self.session, self.keys, "replay", 0)
+    def run(self) -> dict[str, Any]:
+        """Run the ingest, sample and stats threads until stopped, close everything; the summary (stats and
+        ``outcome``). A failed thread is re-raised after the teardown."""
         threads = [
-            threading.Thread(target=self._guarded, args=(self._ingest_loop, sub), name="replay-ingest"),
-            threading.Thread(target=self._guarded, args=(self._sample_loop, queryable), name="replay-sample"),
+            threading.Thread(
+                target=self._guarded, args=(self._ingest_loop, self.transitions), name="replay-ingest"
+            ),
+            threading.Thread(
+                target=self._guarded, args=(self._sample_loop, self.queryable), name="replay-sample"
+            ),
             threading.Thread(target=self._guarded, args=(self._stats_loop,), name="replay-stats"),
         ]
-        for t in threads:
-            t.start()
-        log.info("replay: serving run '%s' (sizes %s)", self.cfg.run.name, self.storage.sizes())
-        while not self.stop.wait(0.5):
-            pass
-        for t in threads:
-            t.join()
-        token.undeclare()
-        control.undeclare()
-        queryable.close()
-        sub.close()
-        for lg in self.logs:
-            lg.close()
+        with self:
+            for t in threads:
+                t.start()
+            log.info("serving run '%s' (sizes %s)", self.cfg.run.name, self.storage.sizes())
+            while not self.stop.wait(0.5):
+                pass
+            for t in threads:
+                t.join()
         if self.failure is not None:
             raise RuntimeError("replay: a service thread failed") from self.failure
+        return {"outcome": self.runtime.outcome(finished=False), **self.stats()}

@@ -191,6 +191,7 @@ def test_random_actor_into_real_replay_pauses_and_stops_on_control(harness_facto
     finally:
         sub.undeclare()
     assert summary["flushed"] and summary["unacked"] == 0 and summary["episodes"] >= 2
+    assert summary["outcome"] == "stopped"
     # exactly once in the table, in order on the wire, tagged with the incarnation
     assert replay["sizes"]["selfplay"] == replay["inserted"]["selfplay"] == summary["steps"]
     order = list(dict.fromkeys(seen))  # first arrivals (a resend may repeat one)
@@ -252,7 +253,7 @@ def test_learned_actor_weights_resend_viz_and_sigterm(harness_factory, tmp_path)
     finally:
         sub.undeclare()
         latest.close()
-    assert summary["bad_weights"] == 1 and summary["policy_version"] == 2
+    assert summary["bad_weights"] == 1 and summary["policy_version"] == 2 and summary["outcome"] == "stopped"
     assert summary["flushed"] and summary["unacked"] == 0 and summary["resent"] >= 1
     versions = [v for _, v in received]
     assert versions == sorted(versions) and set(versions) <= {1, 2}
@@ -272,7 +273,7 @@ def test_expert_actor_sends_reversed_episodes_and_exits_after_budget(harness_fac
     expert = sum(e["length"] for e in stats if e["success"])
     replay = h.replay_sizes(expert)
     h.stop_replay()
-    assert summary["episodes"] == 2 and summary["flushed"]
+    assert summary["episodes"] == 2 and summary["flushed"] and summary["outcome"] == "finished"
     assert summary["successes"] >= 1 and all(e["policy"] == "expert" for e in stats)
     assert replay["sizes"] == {"expert": expert, "selfplay": 0}
 
@@ -294,6 +295,7 @@ def test_sigterm_with_full_outbox_and_no_replay_exits_unflushed(harness_factory)
     finally:
         sub.undeclare()
     assert not summary["flushed"] and summary["unacked"] == 2 and summary["steps"] == 2
+    assert summary["outcome"] == "stopped"
     assert "outbox full" in h.log.read_text()
 
 

@@ -175,6 +175,7 @@ def test_learner_service_over_zenoh_with_the_replay(setup):
     out, err = learner.communicate(timeout=60)
     assert learner.returncode == 0, err
     summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["outcome"] == "stopped"
     saved = read_header(ckpt)
     assert saved.counters["step"] == summary["step"] >= PRETRAIN_STEPS + 6
     assert saved.counters["version"] == summary["version"]
@@ -200,4 +201,5 @@ def test_learner_service_over_zenoh_with_the_replay(setup):
     resumed.send_signal(signal.SIGTERM)
     out, err = resumed.communicate(timeout=60)
     assert resumed.returncode == 0, err
-    assert json.loads(out.strip().splitlines()[-1])["step"] >= summary["step"]
+    last = json.loads(out.strip().splitlines()[-1])
+    assert last["step"] >= summary["step"] and last["outcome"] == "stopped"

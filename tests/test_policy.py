@@ -75,14 +75,14 @@ def test_refuses_weights_of_another_architecture():
     cfg = tiny_config()
     other = Agent(load_config(None, ["model.width=0.25", "learner.device=cpu"]))
     policy = ActorPolicy(cfg, threads=None)
-    before = {k: v.clone() for k, v in policy.policy.nets.state_dict().items()}
+    before = {k: v.clone() for k, v in policy.chain.nets.state_dict().items()}
     with pytest.raises(ArchitectureMismatch, match="architecture"):
         policy.apply(_message(other))
     # a message that claims our hash but carries the other net's tensors is refused by shape
     with pytest.raises(ArchitectureMismatch):
         policy.apply(encode_weights(1, 0, policy.arch, other.weights()))
     assert policy.version == 0
-    after = policy.policy.nets.state_dict()
+    after = policy.chain.nets.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
 
 
@@ -108,7 +108,7 @@ def test_older_or_equal_version_is_skipped():
     assert not policy.apply(_message(old, version=5))
     assert policy.version == 5
     key = next(iter(new.weights()))
-    np.testing.assert_array_equal(policy.policy.nets.state_dict()[key].numpy(), new.weights()[key])
+    np.testing.assert_array_equal(policy.chain.nets.state_dict()[key].numpy(), new.weights()[key])
 
 
 def test_epsilon_random_actions_are_seeded_and_marked():
@@ -133,3 +133,18 @@ def test_epsilon_schedule_is_linear_over_run_episodes():
     assert epsilon_at(cfg, 50) == 0.0
     assert epsilon_at(cfg, 1000) == 0.0
     assert epsilon_at(load_config(None, ["actor.epsilon_episodes=0", "actor.epsilon_end=0.1"]), 3) == 0.1
+
+
+def test_weights_are_a_private_snapshot_not_views_of_the_live_parameters():
+    agent = Agent(tiny_config())
+    snapshot = agent.weights()
+    live = agent.nets.state_dict()
+    assert set(snapshot) == set(live)
+    for key, array in snapshot.items():
+        assert array.dtype == np.float32 and array.flags.c_contiguous
+        assert not np.shares_memory(array, live[key].numpy())
+    key = next(k for k, v in live.items() if v.is_floating_point())
+    before = snapshot[key].copy()
+    with torch.no_grad():
+        live[key].add_(1.0)  # training goes on after the snapshot
+    np.testing.assert_array_equal(snapshot[key], before)

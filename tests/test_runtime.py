@@ -1,0 +1,196 @@
+"""The shared role lifecycle (``common.runtime``), over real Zenoh sessions on loopback.
+
+- ``Stop``, ``RunOutcome`` and ``Periodic`` do what the roles rely on;
+- the control listener obeys only messages for its role and counts bad ones;
+- a role whose constructor fails mid-way (after its session and liveliness token exist) leaves no session,
+  no token and no open file behind;
+- the replay stops on SIGTERM (outcome ``stopped``, exit 0), on SIGINT (``interrupted``, exit 130) and on a
+  control ``stop``, reporting the outcome the same way as every role (the summary's ``outcome``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+from conftest import start_cli, tiny_config
+
+from common.config import TransportConfig
+from common.keys import Keys
+from common.runtime import ControlListener, Periodic, RunOutcome, Stop
+from common.transport import DataPublisher, open_session
+from common.wire import encode_control
+
+
+def _wait(cond, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+@pytest.fixture
+def hub(port):
+    """A test session listening on loopback, and the transport overrides of a role connecting to it."""
+    session = open_session(TransportConfig(listen=[f"tcp/127.0.0.1:{port}"], shared_memory=False))
+    yield session, [f'transport.connect=["tcp/127.0.0.1:{port}"]', "transport.shared_memory=false"]
+    session.close()
+
+
+def _open_files_under(folder: Path) -> list[str]:
+    """Files under ``folder`` this process holds open (from /proc/self/fd)."""
+    paths = (os.readlink(fd) for fd in Path("/proc/self/fd").iterdir() if fd.is_symlink())
+    return [p for p in paths if p.startswith(str(folder))]
+
+
+def _tokens(session, keys: Keys) -> list[str]:
+    return [
+        str(r.ok.key_expr) for r in session.liveliness().get(keys.alive_all, timeout=1.0) if r.ok is not None
+    ]
+
+
+def test_stop_keeps_the_first_outcome_and_outcomes_map_to_exit_codes():
+    stop = Stop()
+    assert not stop.is_set() and stop.outcome is None
+    stop.request(RunOutcome.INTERRUPTED, "SIGINT")
+    stop.request(RunOutcome.STOPPED, "control stop")
+    assert stop.is_set() and stop.outcome is RunOutcome.INTERRUPTED and stop.reason == "SIGINT"
+    plain = Stop()
+    plain.set()
+    assert plain.outcome is RunOutcome.STOPPED
+    codes = {o: o.exit_code for o in RunOutcome}
+    assert codes == {
+        RunOutcome.FINISHED: 0,
+        RunOutcome.STOPPED: 0,
+        RunOutcome.INTERRUPTED: 130,
+        RunOutcome.FAILED: 1,
+    }
+    assert RunOutcome.from_exit_code(0) is RunOutcome.FINISHED
+    assert RunOutcome.from_exit_code(130) is RunOutcome.INTERRUPTED
+    assert RunOutcome.from_exit_code(-signal.SIGTERM) is RunOutcome.STOPPED
+    for code in (1, 2, -signal.SIGKILL):
+        assert RunOutcome.from_exit_code(code) is RunOutcome.FAILED
+    assert json.dumps({"outcome": RunOutcome.STOPPED}) == '{"outcome": "stopped"}'
+
+
+def test_periodic_fires_once_per_interval_on_any_clock():
+    now = [0.0]
+    timer = Periodic(2.0, clock=lambda: now[0])
+    fired = []
+    for t in range(9):
+        now[0] = float(t)
+        fired.append(timer.due())
+    assert fired == [False, False, True, False, True, False, True, False, True]
+
+
+def test_control_listener_obeys_only_its_own_targets(hub):
+    session, _ = hub
+    keys = Keys("ctl")
+    stop = Stop()
+    listener = ControlListener(session, keys, "actor", 3, stop)
+    pub = DataPublisher(session, keys.control)
+    try:
+        assert pub.wait_matched(5)
+        pub.put(b"not a control message")
+        pub.put(encode_control("pause", "actor/3"))
+        _wait(lambda: listener.paused, 5, "the pause")
+        assert listener.bad == 1
+        pub.put(encode_control("resume", "learner"))  # someone else's
+        pub.put(encode_control("stop", "actor/4"))
+        time.sleep(0.3)
+        assert listener.paused and not stop.is_set()
+        pub.put(encode_control("resume", "*"))
+        _wait(lambda: not listener.paused, 5, "the resume")
+        listener.wait_while_paused()  # returns at once when running
+        pub.put(encode_control("stop", "actor"))
+        _wait(stop.is_set, 5, "the stop")
+        assert stop.outcome is RunOutcome.STOPPED and stop.reason == "control stop"
+    finally:
+        pub.close()
+        listener.close()
+
+
+def test_actor_constructor_failing_after_its_token_leaves_no_session_or_token(hub, monkeypatch):
+    import actor.service
+
+    session, transport = hub
+    cfg = tiny_config("run.name=ctor", "env.task=2s", *transport)
+    keys = Keys(cfg.run.name)
+    seen: list[str] = []
+
+    def failing_sender(*args, **kwargs):
+        _wait(lambda: bool(_tokens(session, keys)), 20, "the actor's liveliness token")
+        seen.extend(_tokens(session, keys))
+        raise RuntimeError("the outbox could not be built")
+
+    monkeypatch.setattr(actor.service, "TransitionSender", failing_sender)
+    with pytest.raises(RuntimeError, match="outbox could not be built"):
+        actor.service.ActorService(cfg, 0, policy="random")
+    assert seen == [keys.alive("actor", "0")]  # the token existed while the constructor ran
+    _wait(lambda: not list(session.info.peers_zid()), 10, "the actor's session to close")
+    assert _tokens(session, keys) == []
+
+
+def test_replay_constructor_failing_after_its_session_closes_it_and_its_logs(hub, monkeypatch, tmp_path):
+    import replay.service
+
+    session, transport = hub
+    cfg = tiny_config("run.name=ctor2", f"replay.storage_dir={tmp_path / 'replay'}", *transport)
+
+    def failing_queryable(*args, **kwargs):
+        _wait(lambda: bool(list(session.info.peers_zid())), 20, "the replay's session")
+        raise RuntimeError("no queryable today")
+
+    monkeypatch.setattr(replay.service, "QueueQueryable", failing_queryable)
+    with pytest.raises(RuntimeError, match="no queryable today"):
+        replay.service.ReplayService(cfg)
+    _wait(lambda: not list(session.info.peers_zid()), 10, "the replay's session to close")
+    assert _open_files_under(tmp_path / "replay") == []  # the segment logs were closed too
+    assert sorted(p.name for p in (tmp_path / "replay").iterdir()) == ["expert", "selfplay"]
+    assert _tokens(session, Keys(cfg.run.name)) == []
+
+
+def _start_replay(tmp_path, port: int, name: str):
+    args = ["--set", f"run.name={name}", "--set", f"replay.storage_dir={tmp_path / name}"]
+    args += ["--set", f'transport.listen=["tcp/127.0.0.1:{port}"]', "--json"]
+    return start_cli("replay", *args)
+
+
+def _wait_alive(session, keys: Keys, proc) -> None:
+    def up() -> bool:
+        assert proc.poll() is None, proc.communicate()[1]
+        return keys.alive("replay", 0) in _tokens(session, keys)
+
+    _wait(up, 60, "the replay's liveliness token")
+
+
+@pytest.mark.parametrize(
+    ("how", "code", "outcome"),
+    [("sigterm", 0, "stopped"), ("sigint", 130, "interrupted"), ("control", 0, "stopped")],
+)
+def test_replay_reports_its_typed_outcome(tmp_path, port, how, code, outcome):
+    name = f"out-{how}"
+    keys = Keys(name)
+    proc = _start_replay(tmp_path, port, name)
+    session = open_session(TransportConfig(connect=[f"tcp/127.0.0.1:{port}"], shared_memory=False))
+    try:
+        _wait_alive(session, keys, proc)
+        if how == "control":
+            pub = DataPublisher(session, keys.control)
+            assert pub.wait_matched(10)
+            pub.put(encode_control("stop", "replay"))
+        else:
+            proc.send_signal(signal.SIGTERM if how == "sigterm" else signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        session.close()
+    assert proc.returncode == code, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["outcome"] == outcome and summary["sizes"] == {"expert": 0, "selfplay": 0}
+    assert f"outcome {outcome}" in err
