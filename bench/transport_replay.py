@@ -99,7 +99,13 @@ def start_replay(port: int, run: str) -> subprocess.Popen:
     cfg = {
         "run": {"name": run},
         "transport": {"listen": [f"tcp/127.0.0.1:{port}"]},
-        "replay": {"storage_dir": str(tmp / "replay"), "min_size": 32, "samples_per_insert": 1e6},
+        "replay": {
+            "storage_dir": str(tmp / "replay"),
+            "min_size": 32,
+            "samples_per_insert": 1e6,
+            "sender_messages_per_s": 0,  # flat-out publishers: per-sender admission out of the way too
+            "sender_bytes_per_s": 0,
+        },
     }
     (tmp / "run.yaml").write_text(yaml.safe_dump(cfg))
     log = (tmp / "replay.log").open("w")

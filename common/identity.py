@@ -153,3 +153,43 @@ def claim_actor_id(
         f"could not claim an actor id in {attempts} attempts (many actors starting at once?); "
         "retry, or give --id N explicitly"
     )
+
+
+class Identity:
+    """A resolved actor id and incarnation; ``close`` releases the id claim (if one was made)."""
+
+    def __init__(self, actor_id: int, incarnation: int, claim: tuple[Any, Any] | None = None) -> None:
+        self.actor_id, self.incarnation, self._claim = actor_id, incarnation, claim
+
+    def close(self) -> None:
+        if self._claim is not None:
+            session, token = self._claim
+            token.undeclare()
+            session.close()
+            self._claim = None
+
+
+def resolve(cfg: Any, id_arg: str, incarnation_arg: str, run_dir: str | Path | None = None) -> Identity:
+    """``asrse3 actor --id {N|auto} --incarnation {K|auto}`` as numbers (module docstring for the rules).
+
+    A claimed id holds its own Zenoh session (``cfg.transport``) open until ``close``, so the claim token
+    stays declared while the actor runs."""
+    actor_id = parse_id(id_arg)
+    incarnation = parse_incarnation(incarnation_arg)
+    claim = None
+    if actor_id is None:
+        actor_id = rank_from_environment()
+    if actor_id is None:
+        from common.transport import open_session
+
+        session = open_session(cfg.transport)
+        try:
+            base = _non_negative(os.environ.get("ASRSE3_ACTOR_ID_BASE", "0"), "ASRSE3_ACTOR_ID_BASE")
+            actor_id, token = claim_actor_id(session, Keys(cfg.run.name), base=base)
+        except BaseException:
+            session.close()
+            raise
+        claim = (session, token)
+    if incarnation is None:
+        incarnation = next_incarnation(actor_id, run_dir)
+    return Identity(actor_id, incarnation, claim)

@@ -59,10 +59,10 @@ def half_if_close(arr: np.ndarray) -> np.ndarray:
     if arr.dtype == np.float16:
         return arr
     arr = arr.astype(np.float32, copy=False)
-    half = arr.astype(np.float16)
-    if arr.size == 0:
-        return half
     with np.errstate(invalid="ignore", over="ignore"):
+        half = arr.astype(np.float16)
+        if arr.size == 0:
+            return half
         close = (
             np.isfinite(half).all() and float(np.abs(half.astype(np.float32) - arr).max()) < FLOAT16_TOLERANCE
         )

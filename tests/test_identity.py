@@ -3,7 +3,7 @@
 import threading
 
 import pytest
-from conftest import free_port
+from conftest import free_port, tiny_config
 
 from common.config import TransportConfig
 from common.identity import (
@@ -14,6 +14,7 @@ from common.identity import (
     parse_id,
     parse_incarnation,
     rank_from_environment,
+    resolve,
 )
 from common.keys import Keys
 from common.transport import open_session
@@ -95,4 +96,35 @@ def test_concurrent_claims_get_distinct_lowest_free_ids():
     finally:
         for s in sessions:
             s.close()
+        router.close()
+
+
+def test_resolve_numbers_rank_and_claim(tmp_path, monkeypatch):
+    for name in ("SLURM_PROCID", "SLURM_STEP_ID", "JOB_COMPLETION_INDEX", "ASRSE3_ACTOR_ID_BASE"):
+        monkeypatch.delenv(name, raising=False)
+    port = free_port()
+    cfg = tiny_config(
+        "run.name=ci-resolve", "transport.mode=client", f"transport.connect=[tcp/127.0.0.1:{port}]"
+    )
+    given = resolve(cfg, "3", "7")
+    assert (given.actor_id, given.incarnation) == (3, 7)
+    monkeypatch.setenv("SLURM_PROCID", "4")
+    monkeypatch.setenv("SLURM_STEP_ID", "0")
+    ranked = resolve(cfg, "auto", "auto", tmp_path)
+    assert ranked.actor_id == 4
+    assert (tmp_path / "actors" / "incarnation-4").read_text().strip() == str(ranked.incarnation)
+    monkeypatch.delenv("SLURM_PROCID")
+    router = open_session(
+        TransportConfig(mode="router", listen=[f"tcp/127.0.0.1:{port}"], shared_memory=False)
+    )
+    try:
+        first = resolve(cfg, "auto", "auto")
+        second = resolve(cfg, "auto", "auto")
+        assert (first.actor_id, second.actor_id) == (0, 1), "the first claim holds its id until closed"
+        first.close()
+        third = resolve(cfg, "auto", "auto")
+        assert third.actor_id == 0
+        second.close()
+        third.close()
+    finally:
         router.close()
