@@ -136,6 +136,11 @@ class ReplayConfig:
     expert_path: str = ""  # expert dataset file loaded into the expert table at start (--expert)
     storage_dir: str = ""  # segment log folder; "" means <run dir>/replay
     segment_bytes: int = 64 * 1024 * 1024  # bytes after which the replay's durable log starts a new segment
+    # Per-sender admission (replay/admission.py): token buckets checked before a transition is decoded; a
+    # refused message is counted (rejected.rate_limited) and not acknowledged, so its actor resends it.
+    sender_messages_per_s: float = 1000.0  # transitions/s one sender may sustain; 0: no limit
+    sender_bytes_per_s: float = 64.0 * 1024 * 1024  # message bytes/s one sender may sustain; 0: no limit
+    sender_burst_seconds: float = 2.0  # seconds of either rate a sender may send at once after idling
 
 
 @dataclass
