@@ -75,7 +75,11 @@ class MetricsRecorder:
     def __init__(
         self, directory: str | Path, window: int = 1000, flush_seconds: float = 5.0, viz: Any = None
     ) -> None:
+        from tensorboard.compat.proto.event_pb2 import Event
+        from tensorboard.compat.proto.summary_pb2 import Summary
         from tensorboard.summary.writer.event_file_writer import EventFileWriter
+
+        self._event, self._summary = Event, Summary
 
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -139,14 +143,11 @@ class MetricsRecorder:
         return self.episodes
 
     def _write(self, role: str, ident: str, wall_time: float, step: int, values: dict[str, float]) -> None:
-        from tensorboard.compat.proto.event_pb2 import Event
-        from tensorboard.compat.proto.summary_pb2 import Summary
-
         if not values:
             return
         tags = {f"{role}/{k}": v for k, v in values.items()}
-        summary = Summary(value=[Summary.Value(tag=t, simple_value=v) for t, v in tags.items()])
-        self._tb.add_event(Event(wall_time=wall_time, step=step, summary=summary))
+        summary = self._summary(value=[self._summary.Value(tag=t, simple_value=v) for t, v in tags.items()])
+        self._tb.add_event(self._event(wall_time=wall_time, step=step, summary=summary))
         self._csv.writerows([round(wall_time, 3), role, ident, step, t, repr(v)] for t, v in tags.items())
         self.points += len(tags)
 

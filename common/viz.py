@@ -174,6 +174,7 @@ class Viz:
 
         self.rr = rr
         self.axes = level_axes(self.grid)
+        _viridis()  # its matplotlib import now, not in the first logged step
         self.rec = rr.RecordingStream("asrse3", recording_id=run)
         if cfg.connect:
             self.rec.connect_grpc(cfg.connect)
