@@ -5,6 +5,7 @@ from __future__ import annotations
 import struct
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 from conftest import random_batch
@@ -135,3 +136,53 @@ def test_resume_refuses_a_different_header(tmp_path: Path) -> None:
     other = make_header("4s", "xyt", {"env": {"task": "4s"}}, {})
     with pytest.raises(DatasetError, match=r"cannot resume .*d\.expert"):
         DatasetWriter(path, other, resume=True)
+
+
+DATA = Path(__file__).parent / "data"
+
+
+def pre_schema_transitions() -> list:
+    """The transitions in tests/data/pre_schema.* (written by the code before common/schema.py existed)."""
+    from common.transition import Observation, Transition
+
+    def obs(i: int, holding: bool) -> Observation:
+        hm = np.zeros((90, 90), np.float32)
+        hm[10 + i : 20 + i, 30:40] = 0.025 * (i + 1)
+        ih = np.zeros((1, 24, 24), np.float32)
+        ih[0, 5:9, 5:9] = 0.01 * i
+        return Observation(hm, ih, holding)
+
+    frames = [obs(i, bool(i % 2)) for i in range(7)]
+    return [
+        Transition(frames[i], np.array([i, 2 * i, i % 8]), float(i == 5), i == 5, frames[i + 1], 6 - i, True)
+        for i in range(6)
+    ]
+
+
+def test_a_pre_schema_dataset_still_loads_and_the_format_is_unchanged(tmp_path: Path) -> None:
+    trs = pre_schema_transitions()
+    header, got = read_dataset(DATA / "pre_schema.expert")
+    want = TransitionBatch.stack(trs)
+    assert header["counts"]["transitions"] == 6 and header["creation"] == {"program": "fixture"}
+    for name in want.names:
+        assert np.allclose(got.arrays[name], want.arrays[name], atol=FLOAT16_TOLERANCE), name
+    path = tmp_path / "again.expert"
+    with DatasetWriter(path, make_header("2s", "xyt", {"env": {"task": "2s"}}, {"program": "fixture"})) as w:
+        w.append(TransitionBatch.stack(trs[:3]), meta={"episodes": 0, "next_episode": 0})
+        w.append(TransitionBatch.stack(trs[3:]), meta={"episodes": 1, "next_episode": 1})
+    assert _layout(path) == _layout(DATA / "pre_schema.expert")  # same header, keys, dtypes, shapes, bytes
+
+
+def _layout(path: Path) -> list:
+    """A file's header bytes and its chunks' decoded maps (the order of keys inside a map is free)."""
+    from common import compression
+    from common.dataset import CHUNKS, PREAMBLE
+    from common.framing import scan_records
+
+    raw = path.read_bytes()
+    with path.open("rb") as f:
+        _, start = PREAMBLE.read(f, path)
+    chunks = [
+        msgpack.unpackb(compression.decompress(r.payload, 1 << 30)) for r in scan_records(raw, start, CHUNKS)
+    ]
+    return [raw[:start], *chunks]

@@ -130,3 +130,23 @@ def test_prune_keeps_the_newest_records(tmp_path):
     log.close()
     kept = records(SegmentLog(tmp_path))
     assert removed and len(kept) >= 5 and kept[-5:] == [noise(i, 600) for i in range(15, 20)]
+
+
+def test_a_pre_schema_log_still_replays():
+    from pathlib import Path
+
+    from test_dataset import pre_schema_transitions
+
+    from common.wire import WireSpec, decode_transition
+
+    log = SegmentLog(Path(__file__).parent / "data" / "pre_schema_log")
+    items = list(log.replay())
+    assert items[0] == ("header", {"delivery": {}, "inserted": [0, 0], "time": 0.0}) and log.damage == []
+    msgs = [decode_transition(item, WireSpec()) for kind, item in items[1:]]
+    trs = pre_schema_transitions()
+    assert [m.seq for m in msgs] == list(range(6))
+    assert all(np.array_equal(m.transition.action, tr.action) for m, tr in zip(msgs, trs, strict=True))
+    assert all(
+        np.allclose(m.transition.next_obs.heightmap, tr.next_obs.heightmap, atol=1e-4)
+        for m, tr in zip(msgs, trs, strict=True)
+    )
