@@ -15,7 +15,7 @@ import numpy as np
 
 from common.schema import TransitionSchema, WireSpec, in_hand_channels, value
 
-__all__ = ["Observation", "Transition", "TransitionBatch", "in_hand_channels"]
+__all__ = ["Observation", "Transition", "TransitionBatch", "in_hand_channels", "observation", "transition"]
 
 
 @dataclass
@@ -40,6 +40,20 @@ class Transition:
     step_left: int
     expert: bool
     extra: dict[str, Any] = field(default_factory=dict)  # row fields a schema adds
+
+
+def observation(values: dict[str, Any]) -> Observation:
+    """An ``Observation`` of frame-field ``values`` by name: its attributes, and the rest in ``extra``."""
+    names = ("heightmap", "in_hand", "holding")
+    extra = {k: v for k, v in values.items() if k not in names}
+    return Observation(values["heightmap"], values["in_hand"], bool(values["holding"]), extra)
+
+
+def transition(obs: Observation, next_obs: Observation, values: dict[str, Any]) -> Transition:
+    """A ``Transition`` of row-field ``values`` by name: its attributes, and the rest in ``extra``."""
+    names = ("action", "reward", "done", "step_left", "expert")
+    extra = {k: v for k, v in values.items() if k not in names}
+    return Transition(obs, next_obs=next_obs, extra=extra, **{k: values[k] for k in names})
 
 
 class TransitionBatch:

@@ -51,7 +51,7 @@ from common.keys import check_chunk
 from common.schema import FLOAT16_TOLERANCE, IN_HAND_SIZE, MAX_COUNTER, Field, TransitionSchema, WireSpec
 from common.schema import half_if_close as _half_if_close
 from common.schema import value as _value
-from common.transition import Observation, Transition, TransitionBatch
+from common.transition import Observation, Transition, TransitionBatch, observation, transition
 
 __all__ = ["FLOAT16_TOLERANCE", "IN_HAND_SIZE", "WireSpec", "is_compressed"]
 
@@ -290,10 +290,6 @@ class TransitionMessage:
     policy_version: int
 
 
-_BUILTIN_OBS = ("heightmap", "in_hand", "holding")
-_BUILTIN_ROW = ("action", "reward", "done", "step_left", "expert")
-
-
 def _pack_obs(obs: Observation, schema: TransitionSchema, half: bool) -> dict[str, Any]:
     return {f.name: _encode_value(f, _value(obs, f.name), half) for f in schema.frame_fields}
 
@@ -336,9 +332,7 @@ def _transition_keys(schema: TransitionSchema) -> tuple[str, ...]:
 def _unpack_obs(msg: dict[str, Any], name: str, schema: TransitionSchema, keep_half: bool) -> Observation:
     obs = _get(msg, name, dict)
     _only(obs, tuple(f.name for f in schema.frame_fields), f"{name}.")
-    values = {f.name: _decode_value(f, obs, f"{name}.", keep_half) for f in schema.frame_fields}
-    extra = {k: values.pop(k) for k in list(values) if k not in _BUILTIN_OBS}
-    return Observation(**values, extra=extra)
+    return observation({f.name: _decode_value(f, obs, f"{name}.", keep_half) for f in schema.frame_fields})
 
 
 def decode_transition(data: bytes, spec: WireSpec, keep_half: bool = False) -> TransitionMessage:
@@ -350,9 +344,8 @@ def decode_transition(data: bytes, spec: WireSpec, keep_half: bool = False) -> T
     obs = _unpack_obs(msg, "obs", schema, keep_half)
     next_obs = _unpack_obs(msg, "next_obs", schema, keep_half)
     rows = {f.name: _decode_value(f, msg, "", keep_half) for f in schema.row_fields}
-    extra = {k: rows.pop(k) for k in list(rows) if k not in _BUILTIN_ROW}
     return TransitionMessage(
-        transition=Transition(obs=obs, next_obs=next_obs, **rows, extra=extra),
+        transition=transition(obs, next_obs, rows),
         actor=_chunk_field(msg, "actor"),
         incarnation=_int(msg, "incarnation"),
         episode=_int(msg, "episode"),

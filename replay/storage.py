@@ -1,7 +1,8 @@
 """Replay tables: preallocated arrays, observation frames stored once, float16 heights, batch sampling.
 
 docs/design.md §5. A ``Table`` keeps transitions as rows of small arrays (frame indices, action, reward, ...) and
-observations (heightmap, in-hand image, holding) in a separate frame pool. Within an episode the ``next_obs``
+observations (heightmap, in-hand image, holding) in a separate frame pool; both are preallocated from the
+run's transition schema (``spec.schema``: one array per field, in its store dtype). Within an episode the ``next_obs``
 of step t is the ``obs`` of step t+1, so consecutive transitions of one actor share that frame: each step
 stores one frame instead of two. Frames are reference counted and come from a LIFO free list, so the pool's
 resident memory is the peak number of live frames, not its (lazily zeroed) preallocated size.
@@ -26,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.schema import value
-from common.transition import Observation, Transition, TransitionBatch
+from common.transition import Observation, Transition, TransitionBatch, observation
 from common.wire import EXPERT_TABLE as EXPERT
 from common.wire import SELFPLAY_TABLE as SELFPLAY
 from common.wire import TABLE_NAMES, WireSpec
@@ -165,7 +166,7 @@ class Table:
             self._ref[next_slot] += 1
             nxt = tr.next_obs
             kept = {f.name: np.array(value(nxt, f.name)) for f in self.schema.frame_fields}
-            self._streams[stream] = _Stream(episode, t, next_slot, Observation(**_split_extra(kept)))
+            self._streams[stream] = _Stream(episode, t, next_slot, observation(kept))
         ident = self.head
         rows = {f.name: np.asarray(value(tr, f.name))[None] for f in self.schema.row_fields}
         rows |= {"_obs": np.asarray([obs_slot]), "_next": np.asarray([next_slot]), "_policy": policy_version}
@@ -238,15 +239,6 @@ class Table:
         """Bytes the table would occupy with every preallocated page touched."""
         arrays = [*self._rows.values(), *self._frames.values(), self._ref]
         return sum(a.nbytes for a in arrays)
-
-
-def _split_extra(values: dict[str, np.ndarray]) -> dict[str, object]:
-    """Observation keyword arguments: the built-in frame fields, the rest under ``extra``."""
-    builtin = ("heightmap", "in_hand", "holding")
-    out: dict[str, object] = {k: values[k] for k in builtin if k in values}
-    out["holding"] = bool(out.get("holding", False))
-    out["extra"] = {k: v for k, v in values.items() if k not in builtin}
-    return out
 
 
 @dataclass
