@@ -29,6 +29,7 @@ import signal
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -326,7 +327,7 @@ class InferenceServer:
 
 
 def inference_main(argv: list[str] | None = None) -> int:
-    """``asrse3 inference --config C [--set K=V] [--id I] [--device D] [--threads N]``."""
+    """``asrse3 inference --config C [--set K=V] [--id I] [--device D] [--threads N] [--run-dir D]``."""
     import argparse
     import json
     import sys
@@ -342,14 +343,18 @@ def inference_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     ap.add_argument("--id", default="0", help="server id, one key chunk (several servers: distinct ids)")
     ap.add_argument("--device", choices=("auto", "cpu", "cuda"), help="default: inference.device")
-    ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    ap.add_argument(
+        "--threads", type=int, help="torch intra-op threads (default: inference.threads; 0: torch's)"
+    )
+    ap.add_argument("--run-dir", help="run folder; the server leaves inference-<id>.json there at exit")
     ap.add_argument("--json", action="store_true", help="end with one JSON summary line on stdout")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         cfg = load_config(args.config, args.set)
-        if args.threads > 0:
-            torch.set_num_threads(args.threads)
+        threads = cfg.inference.threads if args.threads is None else args.threads
+        if threads > 0:
+            torch.set_num_threads(threads)
         server = InferenceServer(cfg, args.id, args.device)
     except ValueError as exc:
         print(f"asrse3 inference: {exc}", file=sys.stderr)
@@ -371,6 +376,10 @@ def inference_main(argv: list[str] | None = None) -> int:
     finally:
         session.close()
     log.info("inference %s done: %s", server.id, json.dumps(summary))
+    if args.run_dir:
+        out = Path(args.run_dir) / f"inference-{server.id}.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(summary, indent=1))
     if args.json:
         print(json.dumps(summary), flush=True)
     return 0

@@ -35,7 +35,7 @@ from common.keys import Keys, check_chunk
 from common.transition import Observation
 from common.transport import query_once
 from common.wire import WireError, WireSpec
-from learner.agent import random_actions
+from learner.agent import ActResult, random_actions
 
 log = logging.getLogger("asrse3.actor.remote")
 
@@ -57,6 +57,12 @@ class RemoteStep:
     q_values: list[np.ndarray] | None
     explored: bool
     server: str | None
+
+    def result(self) -> ActResult | None:
+        """The step as the local chain's ``ActResult`` (a batch of one) when Q-values came with it (Rerun)."""
+        if self.q_values is None:
+            return None
+        return ActResult(self.action[None], [q[None] for q in self.q_values], np.array([self.explored]))
 
 
 class ServerSet:

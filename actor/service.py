@@ -10,6 +10,9 @@ In the actor, *policy* means how actions are chosen, one of ``POLICIES``:
   step, then takes the newest broadcast on ``weights`` between env steps: the subscription is a RingChannel(1),
   so the zenoh callback never blocks and stale versions are simply overwritten. ε follows
   ``actor.policy.epsilon_at``.
+  With ``actor.inference: remote`` the actor holds no networks and no weights: ``actor.remote.RemotePolicy``
+  asks an inference server for each greedy action (ε stays here); when no server answers after the
+  retries the episode is dropped (counted in ``dropped``), never finished with a guessed action.
 - ``random``: the ε-random branch only (no networks, no weights).
 - ``expert``: deconstruction episodes, whose reversal is sent (``expert`` = true).
 
@@ -41,6 +44,7 @@ import numpy as np
 import zenoh
 
 from actor.policy import POLICIES, ActorPolicy, ArchitectureMismatch, epsilon_at
+from actor.remote import InferenceUnavailable, RemotePolicy
 from common.actions import grid_from_config
 from common.config import Config, ConfigError
 from common.errors import UsageError
@@ -97,6 +101,9 @@ class EpisodeResult:
 
     def stats(self, **tags: Any) -> dict[str, Any]:
         return dataclasses.asdict(self) | tags
+
+
+DROPPED = EpisodeResult(False, 0, 0.0, "dropped: no inference reply")  # sentinel: an episode given up
 
 
 class WeightsClient:
@@ -178,7 +185,9 @@ class ActorService(Service):
         self.steps = self.episodes = self.successes = 0
         self.grid = grid_from_config(cfg.env)
         env_seed, self.rng = actor_seeds(cfg.run.seed, self.id, self.incarnation)
-        learned = ActorPolicy(cfg) if policy == "learned" else None
+        remote = policy == "learned" and cfg.actor.inference == "remote"  # no networks, no weights here
+        learned = ActorPolicy(cfg) if policy == "learned" and not remote else None
+        self.dropped = 0  # episodes given up because no inference server answered (docs/inference.md)
         self.runtime = RoleRuntime(cfg, "actor", self.name, stop=stop, session=session)
         rt = self.runtime
         with rt.guard():
@@ -186,6 +195,7 @@ class ActorService(Service):
             self.weights = (
                 rt.enter(WeightsClient(rt.session, rt.keys, learned, rt.stop, self.name)) if learned else None
             )
+            self.remote = rt.enter(RemotePolicy(rt.session, cfg, self.name)) if remote else None
             self.viz = rt.enter(Viz(cfg.viz, cfg.run.name, "actor", self.id))
             rt.announce()
             self.sender = rt.enter(
@@ -203,17 +213,24 @@ class ActorService(Service):
     @property
     def version(self) -> int:
         """The weights version the learned policy acts with (0 for random and expert)."""
+        if self.remote is not None:
+            return self.remote.version
         return self.weights.version if self.weights is not None else 0
 
     # -- acting -------------------------------------------------------------------------------------
-    def _choose(self, obs: Observation, episode: int) -> tuple[np.ndarray, ActResult | None, float]:
+    def _choose(self, obs: Observation, episode: int) -> tuple[np.ndarray, ActResult | None, float, int]:
+        """Action, Q-values (when there are any to log), ε and the policy version that chose the action."""
+        if self.remote is not None:
+            eps = epsilon_at(self.cfg, episode)
+            step = self.remote.act(obs, eps, self.rng, self.stop, q_values=self.viz.wants_episode(episode))
+            return step.action, step.result(), eps, step.policy_version
         if self.weights is None:
             hm = np.asarray(obs.heightmap, np.float32)[None]
             action = random_actions(hm, self.grid, self.rng, self.cfg.agent.explore_min_height)[0]
-            return action, None, 1.0
+            return action, None, 1.0, 0
         eps = epsilon_at(self.cfg, episode)
         result = self.weights.learned.act(obs, eps, self.rng)
-        return result.actions[0], result, eps
+        return result.actions[0], result, eps, self.version
 
     def _send(self, tr: Transition, episode: int, t: int, version: int) -> bool:
         """Hand a transition to the outbox, waiting while it is full (the replay is behind or gone) but
@@ -249,8 +266,14 @@ class ActorService(Service):
                 return None
             if self.weights is not None:
                 self.weights.update()
-            version = self.version
-            action, result, eps = self._choose(obs, episode)
+            try:
+                action, result, eps, version = self._choose(obs, episode)
+            except InferenceUnavailable as exc:
+                if self.stop.is_set():
+                    return None
+                self.dropped += 1  # never a guessed action: the episode ends here, unreported
+                log.warning("actor %s: episode %d dropped: %s", self.name, episode, exc)
+                return DROPPED
             next_obs, reward, done, info = env.step(action)
             tr = Transition(obs, action, reward, done, next_obs, env.max_steps - env.steps, False)
             if not self._send(tr, episode, t, version):
@@ -280,8 +303,8 @@ class ActorService(Service):
         """One episode of this actor's policy, its stats published; None when a stop cut it short."""
         t0, steps0 = time.monotonic(), self.steps
         result = self._expert_episode(episode) if self.policy == "expert" else self._selfplay_episode(episode)
-        if result is None:
-            return None
+        if result is None or result is DROPPED:
+            return result
         self.episodes += 1
         self.successes += int(result.success)
         tags = {
@@ -335,6 +358,7 @@ class ActorService(Service):
             "steps": self.steps,
             "bad_weights": self.weights.refused if self.weights is not None else 0,
             "bad_control": self.runtime.control.bad,
+            "dropped": self.dropped,
             "policy_version": self.version,
             "steps_per_s": self.steps / max(acting_s, 1e-9),
             "seconds": time.monotonic() - start,

@@ -179,10 +179,12 @@ class InferenceConfig:
     """The inference servers of remote-mode actors and the ``asrse3 serve`` policy server (docs/inference.md)."""
 
     max_batch: int = 16  # a batch of act requests closes at this many requests or after max_wait_ms
-    max_wait_ms: float = 5.0  # ms after a batch's first request arrived at which the batch closes, full or not
+    max_wait_ms: float = 5.0  # ms after its first request arrived at which a batch closes, full or not
     device: str = "auto"  # "auto" (CUDA when present), "cpu", "cuda"; precision follows learner.precision
     timeout_s: float = 2.0  # a remote actor's wait for one reply before it retries (another server if any)
     retries: int = 3  # tries after the first; when all fail the actor drops the episode, never guesses
+    threads: int = 1  # torch threads of a CPU inference server (more wait on each other beside busy actors)
+    servers: int = 0  # inference servers asrse3 train starts beside the learner (remote actors need >= 1)
 
 
 @dataclass
@@ -327,10 +329,11 @@ def _validate(cfg: Config) -> None:
     inf = cfg.inference
     if not 1 <= inf.max_batch <= 1024:
         raise ConfigError(f"config key 'inference.max_batch' = {inf.max_batch} must lie in [1, 1024]")
-    if inf.max_wait_ms < 0 or inf.timeout_s <= 0 or inf.retries < 0:
+    if inf.max_wait_ms < 0 or inf.timeout_s <= 0 or inf.retries < 0 or inf.threads < 0 or inf.servers < 0:
         raise ConfigError(
-            "config keys 'inference.max_wait_ms' (>= 0), 'inference.timeout_s' (> 0) and "
-            f"'inference.retries' (>= 0) are out of range: {inf.max_wait_ms}, {inf.timeout_s}, {inf.retries}"
+            "config keys 'inference.max_wait_ms', 'inference.retries', 'inference.threads', 'inference.servers' "
+            f"(each >= 0) and 'inference.timeout_s' (> 0) are out of range: {inf.max_wait_ms}, {inf.retries}, "
+            f"{inf.threads}, {inf.servers}, {inf.timeout_s}"
         )
 
 

@@ -275,6 +275,15 @@ class Supervisor:
         self.budget_episodes, self.budget_s, self.as_json = episodes, minutes * 60.0, as_json
         self.replay = Role("replay", _role_argv("replay", run_dir), run_dir.log("replay"))
         self.learner = Role("learner", _role_argv("learner", run_dir), run_dir.log("learner"))
+        # inference servers for remote-mode actors (docs/inference.md), on the learner's device
+        self.inference = [
+            Role(
+                f"inference-{i}",
+                _role_argv("inference", run_dir) + ["--id", str(i)],
+                run_dir.log(f"inference-{i}"),
+            )
+            for i in range(cfg.inference.servers)
+        ]
         self.actors = [
             Role(
                 f"actor-{i}",
@@ -302,7 +311,7 @@ class Supervisor:
 
     @property
     def roles(self) -> list[Role]:
-        return [self.replay, self.learner, *self.actors]
+        return [self.replay, self.learner, *self.inference, *self.actors]
 
     def _extra(self, role: Role) -> list[str]:
         if role in self.actors:
@@ -366,6 +375,8 @@ class Supervisor:
     def _tick(self, progress: Progress, t0: float) -> None:
         self._watch(self.replay)
         learner_running = self._watch(self.learner)
+        for server in self.inference:
+            self._watch(server)
         actors_running = [self._watch(a) for a in self.actors]
         snap = self.stats.snapshot()
         elapsed = time.monotonic() - t0
@@ -414,8 +425,9 @@ class Supervisor:
         return self._summarise(time.monotonic() - t0)
 
     def _shutdown(self, grace: float = 30.0) -> None:
-        """Actors first (they flush their outboxes), then the learner (final checkpoint), then the replay."""
-        for group in (self.actors, [self.learner], [self.replay]):
+        """Actors first (they flush their outboxes), then inference servers, the learner (final checkpoint) and
+        the replay."""
+        for group in (self.actors, self.inference, [self.learner], [self.replay]):
             for role in group:
                 role.signal(signal.SIGTERM)
             deadline = time.monotonic() + grace

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from common.actions import ActionGrid, grid_from_config
+from common.config import Config
 from common.schema import WireSpec
 from common.transition import Observation, TransitionBatch, in_hand_channels
 from learner.batches import batch_arrays
@@ -41,6 +42,7 @@ class ActResult:
 
 _SHORT_NAMES = {"hm": "heightmap", "ih": "in_hand", "g": "holding", "next_hm": "next_heightmap"}
 _SHORT_NAMES |= {"next_ih": "next_in_hand", "next_g": "next_holding"}
+
 
 def select_head(q: torch.Tensor, holding: torch.Tensor) -> torch.Tensor:
     """(B, 2, N) → (B, N): the pick head where g = 0, the place head where g = 1."""
@@ -149,7 +151,7 @@ def stack_observations(obs: Observation | Sequence[Observation]) -> tuple[np.nda
 class Policy:
     """Networks + greedy chain: what an actor needs to act (``act``) and to take new weights."""
 
-    def __init__(self, cfg, device: str | None = None, precision: str | None = None) -> None:  # noqa: ANN001
+    def __init__(self, cfg: Config, device: str | None = None, precision: str | None = None) -> None:
         self.cfg = cfg
         self.grid = grid_from_config(cfg.env)
         self.device = resolve_device(device or cfg.learner.device)
@@ -238,7 +240,7 @@ class Policy:
 class Agent(Policy):
     """Policy + target networks, TD/imitation losses and Adam per network (docs/method.md §3, §5)."""
 
-    def __init__(self, cfg, device: str | None = None, precision: str | None = None) -> None:  # noqa: ANN001
+    def __init__(self, cfg: Config, device: str | None = None, precision: str | None = None) -> None:
         super().__init__(cfg, device, precision)
         self.target = copy.deepcopy(self.nets).requires_grad_(False)
         lc, ac = cfg.learner, cfg.agent

@@ -27,6 +27,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from common.config import ReplayConfig
+
 HOLD, GO = "hold", "go"
 
 
@@ -92,7 +94,7 @@ class RateLimiter:
         self._largest = max_batch  # the largest batch asked for so far: holds leave room for it
 
     @classmethod
-    def from_config(cls, rc, batch_size: int) -> RateLimiter:  # noqa: ANN001 - ReplayConfig
+    def from_config(cls, rc: ReplayConfig, batch_size: int) -> RateLimiter:
         """The limiter of ``replay.*`` for a learner asking batches of ``batch_size``."""
         return cls(rc.min_size, rc.samples_per_insert, rc.spi_error, batch_size, rc.limit_actors)
 

@@ -25,6 +25,7 @@ from conftest import free_port
 
 from common.config import TransportConfig, load_config
 from common.keys import Keys
+from common.rundir import RunDir
 from common.transport import DataPublisher, QueueQueryable, QueueSubscriber, open_session
 from common.wire import (
     WireSpec,
@@ -131,7 +132,7 @@ class Harness:
     def wait_exit(self, timeout: float = 30.0) -> dict:
         code = self.proc.wait(timeout=timeout)
         assert code == 0, self.log.read_text()
-        return json.loads((self.tmp / "actors" / "actor-0.2.json").read_text())
+        return json.loads(RunDir(self.tmp).actor_summary("0", 2).read_text())
 
     def close(self) -> None:
         for proc in (self.proc, self.replay):
@@ -200,29 +201,24 @@ def test_random_actor_into_real_replay_pauses_and_stops_on_control(harness_facto
     assert [(e, t) for _, e, t, _ in order if e == 0] == [(0, t) for t in range(stats[0]["length"])]
 
 
-def test_learned_actor_weights_resend_viz_and_sigterm(harness_factory, tmp_path):
-    rrd = tmp_path / "viz.rrd"
-    h = harness_factory(
-        {"actor": {"resend_seconds": 0.3}, "viz": {"enabled": True, "save": str(rrd), "every": 1}}
-    )
-    torch.manual_seed(0)
-    agent = Agent(h.cfg)
-    foreign = Agent(load_config(None, ["model.width=0.25", "learner.device=cpu"]))
+def _serve_latest(h: Harness, answers: list[bytes]) -> tuple[QueueQueryable, threading.Thread]:
+    """Answer ``weights/latest`` queries with ``answers``, one each, in order (on a thread)."""
     latest = QueueQueryable(h.session, h.keys.weights_latest)
-    answers = [
-        encode_weights(1, 10, foreign.arch, foreign.weights()),
-        encode_weights(1, 10, agent.arch, agent.weights()),
-    ]
 
-    def serve_latest() -> None:
+    def serve() -> None:
         while answers:
             q = latest.get(timeout=0.1)
             if q is not None:
                 QueueQueryable.reply(q, answers.pop(0))
 
-    server = threading.Thread(target=serve_latest, daemon=True)
+    server = threading.Thread(target=serve, daemon=True)
     server.start()
-    # a test replay that drops the first ack of seq 0, so the actor must resend it
+    return latest, server
+
+
+def _replay_dropping_the_first_ack(h: Harness) -> tuple[object, list[tuple[int, int]]]:
+    """A test replay that acks every transition but the first arrival of seq 0 (so the actor must resend
+    it); returns its subscriber and the (seq, policy_version) of every arrival."""
     received: list[tuple[int, int]] = []
     dropped = threading.Event()
 
@@ -234,7 +230,23 @@ def test_learned_actor_weights_resend_viz_and_sigterm(harness_factory, tmp_path)
             return
         h.session.put(h.keys.acks("0"), encode_ack("0", msg.incarnation, [msg.seq]))
 
-    sub = h.session.declare_subscriber(h.keys.transitions("0"), on_transition)
+    return h.session.declare_subscriber(h.keys.transitions("0"), on_transition), received
+
+
+def test_learned_actor_weights_resend_viz_and_sigterm(harness_factory, tmp_path):
+    rrd = tmp_path / "viz.rrd"
+    h = harness_factory(
+        {"actor": {"resend_seconds": 0.3}, "viz": {"enabled": True, "save": str(rrd), "every": 1}}
+    )
+    torch.manual_seed(0)
+    agent = Agent(h.cfg)
+    foreign = Agent(load_config(None, ["model.width=0.25", "learner.device=cpu"]))
+    answers = [
+        encode_weights(1, 10, foreign.arch, foreign.weights()),
+        encode_weights(1, 10, agent.arch, agent.weights()),
+    ]
+    latest, server = _serve_latest(h, answers)
+    sub, received = _replay_dropping_the_first_ack(h)
     try:
         h.start_actor("learned")
         first = h.episodes(1, timeout=90)[0]
@@ -337,6 +349,6 @@ def test_actor_replay_learner_loop_then_eval_of_the_learners_checkpoint(harness_
             learner.wait()
     assert versions == sorted(versions) and versions[0] >= 1
     assert summary["flushed"] and summary["policy_version"] >= 3
-    result = evaluate(None, learner_dir / "learner.ckpt", episodes=2, seed=1)
+    result = evaluate(None, RunDir(learner_dir).checkpoint, episodes=2, seed=1)
     assert result["step"] >= 4 and result["episodes"] == 2
     assert 0.0 <= result["ci95"][0] <= result["success_rate"] <= result["ci95"][1] <= 1.0

@@ -6,15 +6,19 @@ servers in threads or as ``asrse3 inference`` subprocesses, remote policies aski
 
 from __future__ import annotations
 
+import json
+import os
 import signal
+import subprocess
 import threading
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
 import torch
-from conftest import block_scene, start_cli, tiny_config
+from conftest import ROOT, block_scene, cli_command, start_cli, tiny_config
 
 from actor.inference import BatchedPolicy, InferenceServer
 from actor.policy import ActorPolicy
@@ -197,7 +201,11 @@ def test_malformed_requests_get_error_replies_and_cost_no_good_request(hub, port
                 "kind": "act_request",
                 "actor": "x",
                 "request": 7,
-                "obs": {"heightmap": pack_array(np.zeros((64, 64), np.float32)), "in_hand": 0, "holding": False},
+                "obs": {
+                    "heightmap": pack_array(np.zeros((64, 64), np.float32)),
+                    "in_hand": 0,
+                    "holding": False,
+                },
             }
         )
         bad = {
@@ -344,3 +352,79 @@ def test_remote_policy_fails_over_when_its_server_is_killed(hub, port):
             if p.poll() is None:
                 p.kill()
             p.communicate(timeout=10)
+
+
+def _inference_pids(run_dir) -> list[int]:  # noqa: ANN001
+    from common.rundir import RunDir
+
+    config, found = str(RunDir(run_dir).config), []
+    for proc in Path("/proc").iterdir():
+        try:
+            args = (proc / "cmdline").read_bytes().decode(errors="replace").split("\0")
+        except OSError:
+            continue
+        if proc.name.isdigit() and config in args and "inference" in args:
+            found.append(int(proc.name))
+    return found
+
+
+@pytest.mark.slow
+def test_train_with_remote_actors_survives_a_killed_inference_server(tmp_path, expert_file):
+    """``asrse3 train`` with ``actor.inference: remote`` and one inference server beside the learner: the
+    episodes use advancing weight versions through the server; the server is SIGKILLed mid-run, the
+    supervisor restarts it and the actors carry on (waiting or dropping an episode, never crashing)."""
+    from common.rundir import RunDir
+
+    run_dir = tmp_path / "run"
+    cmd = cli_command(
+        "train", "--config", str(ROOT / "deploy/configs/default.yaml"), "--expert", str(expert_file),
+        "--actors", "2", "--minutes", "1.5", "--run-dir", str(run_dir), "--json",
+        "--set", "run.name=ci-remote", "--set", "model.width=0.125", "--set", "learner.pretrain_steps=6",
+        "--set", "learner.weights_every=2", "--set", "learner.target_update=4", "--set", "learner.batch_size=8",
+        "--set", "replay.min_size=8", "--set", "actor.inference=remote", "--set", "inference.servers=1",
+        "--set", "inference.timeout_s=1.0",
+    )  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not _remote_episodes(run_dir):
+            time.sleep(1.0)
+        assert _remote_episodes(run_dir), "no remote-actor episode finished"
+        pids = _inference_pids(run_dir)
+        assert pids, "no inference server process found"
+        for pid in pids:
+            os.kill(pid, signal.SIGKILL)
+        out, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err[-3000:]
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["restarts"]["inference-0"] >= 1 and summary["restarts"]["actor-0"] == 0
+    assert summary["restarts"]["actor-1"] == 0
+    full = json.loads(RunDir(run_dir).summary.read_text())
+    versions = [c["policy_version"] for c in full["curve"]]
+    assert max(versions) > min(versions) >= 0 and max(versions) > 1, "episodes never used newer weights"
+    server = json.loads((run_dir / "inference-0.json").read_text())  # the restarted server, at the end
+    assert server["requests"] > 0 and server["policy_version"] > 1
+    actors = [json.loads(p.read_text()) for p in sorted(RunDir(run_dir).root.rglob("actor-*.json"))]
+    assert actors and all(a["bad_weights"] == 0 and a["episodes"] > 0 for a in actors)
+    assert "Traceback" not in RunDir(run_dir).log("actor-0").read_text()
+
+
+def _remote_episodes(run_dir) -> bool:  # noqa: ANN001
+    """True once ``asrse3 status`` hears an episode with a learned version and the inference server alive."""
+    from common.rundir import RunDir
+
+    if not RunDir(run_dir).config.is_file():
+        return False
+    status = subprocess.run(
+        cli_command("status", "--run-dir", str(run_dir), "--seconds", "3", "--json"),
+        cwd=ROOT, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    if status.returncode != 0 or not status.stdout.strip():
+        return False
+    picture = json.loads(status.stdout)
+    versions = [e.get("policy_version", 0) for e in picture.get("episodes", [])]
+    return "inference/0" in picture.get("alive", []) and any(v > 0 for v in versions)

@@ -26,6 +26,7 @@ from conftest import free_port, start_cli
 from common.config import TransportConfig, load_config
 from common.dataset import read_dataset
 from common.keys import Keys
+from common.rundir import RunDir
 from common.transition import Observation, Transition
 from common.transport import DataPublisher, QueueSubscriber, open_session, query_once
 from common.wire import decode_stats, decode_weights, encode_control, encode_transition
@@ -160,7 +161,7 @@ def test_learner_service_over_zenoh_with_the_replay(setup):
     _wait("self-play training", lambda: watcher.last_stats().get("step", 0) >= PRETRAIN_STEPS + 6, procs)
     assert watcher.last_stats()["policy_lag"] >= 0
 
-    ckpt = setup["run_dir"] / "learner.ckpt"
+    ckpt = RunDir(setup["run_dir"]).checkpoint
     _wait("a periodic checkpoint", ckpt.exists, procs)
     assert read_header(ckpt).arch == arch_hash(cfg)
 
@@ -180,15 +181,22 @@ def test_learner_service_over_zenoh_with_the_replay(setup):
     assert saved.counters["step"] == summary["step"] >= PRETRAIN_STEPS + 6
     assert saved.counters["version"] == summary["version"]
     _wait("the liveliness token to vanish", lambda: not alive(), [], timeout=20)
+    _assert_losses_recorded(setup["rrd"])
+
+    _assert_resume_continues(setup, watcher, ckpt, summary, procs)
+
+
+def _assert_losses_recorded(rrd: Path) -> None:
+    """The Rerun recording holds the loss curves."""
     rerun = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
-    printed = subprocess.run(
-        [rerun, "rrd", "print", str(setup["rrd"])], capture_output=True, text=True, timeout=60
-    )
+    printed = subprocess.run([rerun, "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=60)
     assert printed.returncode == 0, printed.stderr
     for entity in ("learner/loss/td/q1", "learner/loss/sdqfd/q2", "learner/loss/total", "learner/td_error"):
         assert entity in printed.stdout
 
-    # resume: the step count and the weight versions continue
+
+def _assert_resume_continues(setup: dict, watcher: Watcher, ckpt: Path, summary: dict, procs: list) -> None:
+    """``--resume``: the step count and the weight versions continue from the stopped learner's."""
     resumed = start_cli("learner", *setup["learner_args"], "--resume", str(ckpt))
     procs.append(resumed)
     _wait(
