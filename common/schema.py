@@ -103,22 +103,53 @@ class Field:
         return _INT_WIRE if dt.kind == "i" else (dt.newbyteorder("<").str,)
 
     def problem(self, arr: np.ndarray, label: str = "") -> str | None:
-        """Why ``arr`` (rows of this field, any leading shape) breaks the bounds, or None if it does not."""
+        """Why ``arr`` (rows of this field, any leading shape) is not finite or breaks the bounds, or None.
+
+        The common case costs one min and one max (float16 is widened first: numpy reduces float16 slowly);
+        NaN fails the min/max test too, so finiteness is checked only off that path."""
         label = label or self.name
-        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        arr = np.asarray(arr)
+        if arr.size == 0 or (arr.dtype.kind not in "fc" and self.low is None):
+            return None
+        ceiling = self._half_ceiling
+        if arr.dtype == np.float16 and ceiling is not None and int(arr.view(np.uint16).max()) <= ceiling:
+            return None  # every value is a non-negative float16 no larger than the bound (NaN/inf are larger)
+        a = arr.astype(np.float32) if arr.dtype == np.float16 else arr
+        high = None if self.high is None else np.asarray(self.high)
+        if high is not None and high.ndim == 0 and not self.integral:
+            if self.low <= a.min() and a.max() <= high:
+                return None
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
             return f"field '{label}': holds NaN or infinite values"
-        if self.low is None or arr.size == 0:
+        if high is None:
             return None
-        low, high = np.asarray(self.low), np.asarray(self.high)
-        if high.ndim == 0 and self.low <= arr.min() and arr.max() <= high and not self.integral:
+        return self._out_of_bounds(a, high, label)
+
+    @functools.cached_property
+    def _half_ceiling(self) -> int | None:
+        """The bit pattern of the largest float16 within ``high``, when ``low`` <= 0 lets every non-negative
+        value pass (then a float16 array passes iff its largest uint16 view is at most this), else None."""
+        if (
+            self.low is None
+            or self.low > 0
+            or np.ndim(self.high)
+            or self.integral
+            or not 0 <= self.high < 65504
+        ):
             return None
-        bad = (arr < low) | (arr > high)
+        h = np.float16(self.high)
+        if float(h) > self.high:
+            h = np.nextafter(h, np.float16(-np.inf))
+        return int(np.asarray(h).view(np.uint16))
+
+    def _out_of_bounds(self, a: np.ndarray, high: np.ndarray, label: str) -> str | None:
+        bad = (a < self.low) | (a > high)
         if self.integral:
-            bad |= arr != np.round(arr)
+            bad |= a != np.round(a)
         if not bad.any():
             return None
         where = tuple(int(i) for i in np.argwhere(bad)[0])
-        value = arr[where].item()
+        value = a[where].item()
         col = f"[{where[-1]}]" if high.ndim else ""
         top = (high[where[-1]] if high.ndim else high).item()
         if np.dtype(self.dtype).kind == "i":

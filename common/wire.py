@@ -11,7 +11,9 @@ wire dtypes, per-row shape and value bounds. Kinds and their encoders / decoders
 
 - ``transition``: ``encode_transition(tr, actor=, incarnation=, episode=, t=, seq=, policy_version=)`` /
   ``decode_transition(data, spec) -> TransitionMessage``; frame fields inside ``obs`` / ``next_obs``, row
-  fields at the top level, scalars as msgpack scalars.
+  fields at the top level, scalars as msgpack scalars. The last transition of a self-play episode may
+  carry ``outcome`` (``EpisodeOutcome``: success, invalid reason, learner step), from which the replay
+  writes the episode's durable record when it first stores that transition.
 - ``ack``: ``encode_ack(actor, incarnation, seqs)`` / ``decode_ack(data) -> Ack``.
 - ``sample_request``: ``encode_sample_request(batch_size, phase)`` / ``decode_sample_request(data)``;
   phase is ``"pretrain"`` (expert table only) or ``"selfplay"`` (mixed by expert_fraction).
@@ -19,8 +21,9 @@ wire dtypes, per-row shape and value bounds. Kinds and their encoders / decoders
   the reply to a sample request; ``table`` holds ``EXPERT_TABLE`` / ``SELFPLAY_TABLE`` per row. ``retry``:
   ``encode_retry(reason, after)`` / ``decode_retry`` is the reply when the replay cannot serve yet;
   ``decode_sample_reply`` returns either.
-- ``weights``: ``encode_weights(version, step, arch, tensors)`` / ``decode_weights(data) -> Weights``
-  with a crc32 ``checksum`` over the tensor bytes in name order.
+- ``weights``: ``encode_weights(version, step, arch, tensors, phase=)`` / ``decode_weights(data) -> Weights``
+  with a crc32 ``checksum`` over the tensor bytes in name order; ``phase`` is the learner's phase when it
+  took the snapshot (``pretrain`` / ``selfplay``): actors play self-play only with ``selfplay`` weights.
 - ``stats``: ``encode_stats(role, ident, data)`` / ``decode_stats``; ``control``: ``encode_control(command)``
   / ``decode_control`` with command ``stop``, ``pause`` or ``resume``.
 
@@ -64,13 +67,15 @@ EXPERT_TABLE, SELFPLAY_TABLE = 0, 1  # BatchMessage.table codes (the replay's tw
 TABLE_NAMES = ("expert", "selfplay")  # by table code
 _ENVELOPE = ("v", "kind")
 _TRANSITION_IDS = ("actor", "incarnation", "episode", "t", "seq", "policy_version")
+_OUTCOME_KEYS = ("success", "invalid_reason", "learner_step")
+MAX_REASON_CHARS = 200
 _BATCH_EXTRA = ("ids", "table", "policy_version")
 KEYS: dict[str, tuple[str, ...]] = {  # the top-level keys of each kind (transition: see _transition_keys)
     "ack": ("actor", "incarnation", "seqs"),
     "sample_request": ("batch_size", "phase"),
     "batch": ("phase", "n", "arrays", "meta"),
     "retry": ("reason", "after"),
-    "weights": ("version", "step", "arch", "tensors", "checksum"),
+    "weights": ("version", "step", "arch", "phase", "tensors", "checksum"),
     "stats": ("role", "id", "time", "data"),
     "control": ("command", "target"),
 }
@@ -245,7 +250,7 @@ def _checked(f: Field, arr: np.ndarray, label: str) -> np.ndarray:
 def _field_array(f: Field, item: Any, label: str, rows: int | None, keep_half: bool = False) -> np.ndarray:
     """A validated array field (``rows`` leading rows, or one row when None) in the schema's dtype."""
     shape = f.shape if rows is None else (rows, *f.shape)
-    arr = _checked(f, unpack_array(item, label, f.wire_dtypes, shape), label)
+    arr = _checked(f, unpack_array(item, label, f.wire_dtypes, shape, finite=False), label)  # f checks finite
     if f.image and keep_half and arr.dtype == np.float16:
         return arr
     return np.array(arr, dtype=f.dtype)
@@ -272,11 +277,23 @@ def _decode_value(f: Field, msg: dict[str, Any], where: str, keep_half: bool) ->
     v = _get(msg, f.name, int, where) if kind in "iu" else _float(msg, f.name, where)
     if kind in "iu" and not -MAX_COUNTER <= v <= MAX_COUNTER:
         raise WireError(f"field '{where}{f.name}' = {v} exceeds {MAX_COUNTER} in magnitude")
-    _checked(f, np.asarray(v), f"{where}{f.name}")
+    if f.low is not None and not (f.low <= v <= f.high and (not f.integral or v == round(v))):
+        _checked(f, np.asarray(v), f"{where}{f.name}")  # raises, naming the bound
     return v
 
 
 # -- transition -------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class EpisodeOutcome:
+    """How a self-play episode ended, carried by its last transition: ``invalid_reason`` is "" on success,
+    else a short printable line (at most ``MAX_REASON_CHARS``); ``learner_step`` is the step of the weights
+    that played it."""
+
+    success: bool
+    invalid_reason: str
+    learner_step: int
+
+
 @dataclass
 class TransitionMessage:
     """A decoded transition with its delivery and provenance fields."""
@@ -288,6 +305,7 @@ class TransitionMessage:
     t: int
     seq: int
     policy_version: int
+    outcome: EpisodeOutcome | None = None
 
 
 def _pack_obs(obs: Observation, schema: TransitionSchema, half: bool) -> dict[str, Any]:
@@ -306,8 +324,10 @@ def encode_transition(
     half: bool = True,
     compress: bool = False,
     schema: TransitionSchema | None = None,
+    outcome: EpisodeOutcome | None = None,
 ) -> bytes:
-    """The ``transition`` message of ``tr`` (fields of ``schema``, default the built-in ones)."""
+    """The ``transition`` message of ``tr`` (fields of ``schema``, default the built-in ones); ``outcome``
+    only on the last transition of an episode."""
     schema = schema or WireSpec().schema
     msg: dict[str, Any] = {
         "v": VERSION,
@@ -322,11 +342,37 @@ def encode_transition(
         "next_obs": _pack_obs(tr.next_obs, schema, half),
     }
     msg |= {f.name: _encode_value(f, _value(tr, f.name), half) for f in schema.row_fields}
+    if outcome is not None:
+        if not tr.done:
+            raise ValueError("an episode outcome belongs on the episode's last transition (done = True)")
+        msg["outcome"] = {
+            "success": bool(outcome.success),
+            "invalid_reason": str(outcome.invalid_reason),
+            "learner_step": int(outcome.learner_step),
+        }
     return _pack(msg, compress)
 
 
 def _transition_keys(schema: TransitionSchema) -> tuple[str, ...]:
-    return _ENVELOPE + _TRANSITION_IDS + ("obs", "next_obs") + tuple(f.name for f in schema.row_fields)
+    rows = tuple(f.name for f in schema.row_fields)
+    return _ENVELOPE + _TRANSITION_IDS + ("obs", "next_obs", "outcome") + rows
+
+
+def _outcome(msg: dict[str, Any], done: bool) -> EpisodeOutcome | None:
+    if "outcome" not in msg:
+        return None
+    if not done:
+        raise WireError("field 'outcome': only the last transition of an episode (done) carries one")
+    out = _get(msg, "outcome", dict)
+    _only(out, _OUTCOME_KEYS, "outcome.")
+    reason = _get(out, "invalid_reason", str, "outcome.")
+    if len(reason) > MAX_REASON_CHARS or not reason.isprintable():
+        raise WireError(
+            f"field 'outcome.invalid_reason': not a printable line of <= {MAX_REASON_CHARS} chars"
+        )
+    return EpisodeOutcome(
+        _get(out, "success", bool, "outcome."), reason, _int(out, "learner_step", where="outcome.")
+    )
 
 
 def _unpack_obs(msg: dict[str, Any], name: str, schema: TransitionSchema, keep_half: bool) -> Observation:
@@ -352,6 +398,7 @@ def decode_transition(data: bytes, spec: WireSpec, keep_half: bool = False) -> T
         t=_int(msg, "t"),
         seq=_int(msg, "seq"),
         policy_version=_int(msg, "policy_version"),
+        outcome=_outcome(msg, bool(rows["done"])),
     )
 
 
@@ -522,6 +569,7 @@ class Weights:
     arch: str
     tensors: dict[str, np.ndarray]
     checksum: int
+    phase: str = "selfplay"  # the learner's phase at the snapshot (one of PHASES)
 
 
 def _packed_checksum(packed: dict[str, list[Any]]) -> int:
@@ -538,8 +586,15 @@ def tensors_checksum(tensors: dict[str, np.ndarray]) -> int:
 
 
 def encode_weights(
-    version: int, step: int, arch: str, tensors: dict[str, np.ndarray], compress: bool = False
+    version: int,
+    step: int,
+    arch: str,
+    tensors: dict[str, np.ndarray],
+    compress: bool = False,
+    phase: str = "selfplay",
 ) -> bytes:
+    if phase not in PHASES:
+        raise ValueError(f"weights phase must be one of {PHASES}, got {phase!r}")
     packed = {name: pack_array(t) for name, t in tensors.items()}
     msg = {
         "v": VERSION,
@@ -547,6 +602,7 @@ def encode_weights(
         "version": int(version),
         "step": int(step),
         "arch": str(arch),
+        "phase": phase,
         "tensors": packed,
         "checksum": _packed_checksum(packed),
     }
@@ -565,7 +621,10 @@ def decode_weights(data: bytes) -> Weights:
     actual = _packed_checksum(raw)
     if actual != checksum:
         raise WireError(f"field 'checksum': {checksum} does not match the tensors' crc32 {actual}")
-    return Weights(_int(msg, "version"), _int(msg, "step"), _get(msg, "arch", str), tensors, checksum)
+    phase = _get(msg, "phase", str)
+    if phase not in PHASES:
+        raise WireError(f"field 'phase': {phase!r} is not one of {', '.join(PHASES)}")
+    return Weights(_int(msg, "version"), _int(msg, "step"), _get(msg, "arch", str), tensors, checksum, phase)
 
 
 # -- stats / control --------------------------------------------------------------------------------------
