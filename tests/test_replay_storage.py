@@ -156,6 +156,7 @@ def test_service_loads_expert_dataset_and_refuses_a_mismatched_one(tmp_path):
     assert service.storage.expert.frames_live <= 16  # 3 episodes of 4 steps share frames (+1 per chunk edge)
     s = service.storage.sample(32, "pretrain", np.random.default_rng(0))
     assert s.batch.expert.all() and (s.table == EXPERT).all()
+    service.close()  # its Zenoh session and segment logs
     cfg6 = load_config(None, ["env.action_space=6dof", f"replay.storage_dir={tmp_path / 'r6'}"])
     with pytest.raises(ValueError, match="action_space is 'xyt', this run needs '6dof'"):
         ReplayService(cfg6, session=None, expert_path=str(tmp_path / "expert.ds"))
