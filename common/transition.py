@@ -80,6 +80,13 @@ class TransitionBatch:
     def __setattr__(self, name: str, arr: np.ndarray) -> None:
         self.arrays[name] = arr
 
+    def __getstate__(self) -> dict[str, np.ndarray]:
+        return self.arrays
+
+    def __setstate__(self, arrays: dict[str, np.ndarray]) -> None:
+        """Unpickling (expert workers send batches to their parent) must bypass ``__setattr__``."""
+        object.__setattr__(self, "arrays", arrays)
+
     def __len__(self) -> int:
         return int(next(iter(self.arrays.values())).shape[0])
 
