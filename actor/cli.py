@@ -93,8 +93,9 @@ def render_main(argv: list[str] | None = None) -> int:
 
 @command("asrse3 actor")
 def actor_main(argv: list[str] | None = None) -> int:
-    """``asrse3 actor --config C [--set K=V] --id I --incarnation K [--run-dir D] [--policy P]``."""
+    """``asrse3 actor --config C [--set K=V] --id I|auto [--incarnation K|auto] [--run-dir D] [--policy P]``."""
     from actor.service import ActorService
+    from common import identity
     from common.runtime import run_role
 
     ap = role_parser(
@@ -102,8 +103,14 @@ def actor_main(argv: list[str] | None = None) -> int:
         "run one actor process (docs/design.md §7)",
         run_dir_help="run folder; the actor leaves actors/actor-<id>.<incarnation>.json there",
     )
-    ap.add_argument("--id", type=int, required=True, help="actor id (0..actor.count-1)")
-    ap.add_argument("--incarnation", type=int, default=0, help="restart counter, new on every restart")
+    ap.add_argument(
+        "--id", required=True, help="actor id, or auto: the task rank or the lowest free id (docs/cluster.md)"
+    )
+    ap.add_argument(
+        "--incarnation",
+        default="auto",
+        help="restart counter, larger on every restart; auto (default): Unix time in ms (docs/cluster.md)",
+    )
     ap.add_argument(
         "--policy",
         choices=("learned", "random", "expert"),
@@ -113,10 +120,16 @@ def actor_main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     cfg = load_args_config(args)
     run_dir = RunDir(args.run_dir) if args.run_dir else None
-    return run_role(
-        lambda stop: ActorService(cfg, args.id, args.incarnation, args.policy, run_dir=run_dir, stop=stop),
-        args.json,
-    )
+    ident = identity.resolve(cfg, args.id, args.incarnation, args.run_dir)
+    try:
+        return run_role(
+            lambda stop: ActorService(
+                cfg, ident.actor_id, ident.incarnation, args.policy, run_dir=run_dir, stop=stop
+            ),
+            args.json,
+        )
+    finally:
+        ident.close()
 
 
 @command("asrse3 eval")

@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from common.errors import UsageError
 from common.keys import Keys
 
 log = logging.getLogger(__name__)
@@ -40,7 +41,7 @@ CLAIM_ROLE = "actor-claim"
 RANK_VARIABLES = ("SLURM_PROCID", "JOB_COMPLETION_INDEX")
 
 
-class IdentityError(ValueError):
+class IdentityError(UsageError):
     """An id or incarnation could not be parsed or claimed; the message says what to do."""
 
 
@@ -179,6 +180,11 @@ def resolve(cfg: Any, id_arg: str, incarnation_arg: str, run_dir: str | Path | N
     claim = None
     if actor_id is None:
         actor_id = rank_from_environment()
+    if actor_id is None and cfg.transport.security.enabled:
+        raise IdentityError(
+            "--id auto in the secure profile needs a task rank (SLURM_PROCID, JOB_COMPLETION_INDEX): each "
+            "actor id has its own credentials (docs/security.md), so give --id N with user actor-N"
+        )
     if actor_id is None:
         from common.transport import open_session
 
