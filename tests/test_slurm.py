@@ -70,16 +70,28 @@ def _kill_pidfile(path: Path) -> None:
         pass
 
 
-def _kill_stepds(d: Path) -> None:
-    """slurmstepd processes of this cluster (they keep its log open) outlive a stopped slurmd: end them."""
+def _stepds(d: Path) -> list[int]:
+    """Pids of the slurmstepd processes of the cluster in ``d`` (they hold its log open)."""
+    pids = []
     for proc in Path("/proc").iterdir():
         try:
-            if not proc.name.isdigit() or (proc / "comm").read_text().strip() != "slurmstepd":
-                continue
-            if any(str(d) in os.readlink(fd) for fd in (proc / "fd").iterdir()):
-                os.kill(int(proc.name), signal.SIGKILL)
+            if proc.name.isdigit() and (proc / "comm").read_text().strip() == "slurmstepd":
+                if any(str(d) in os.readlink(fd) for fd in (proc / "fd").iterdir()):
+                    pids.append(int(proc.name))
         except OSError:
             continue
+    return pids
+
+
+def _stop_cluster(d: Path, pidfiles: list[Path]) -> None:
+    """Let the step daemons finish (10 s at most), stop the daemons, then kill any step daemon left."""
+    deadline = time.monotonic() + 10
+    while _stepds(d) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    for pidfile in reversed(pidfiles):
+        _kill_pidfile(pidfile)
+    for pid in _stepds(d):
+        os.kill(pid, signal.SIGKILL)
 
 
 @pytest.fixture(scope="module")
@@ -123,9 +135,7 @@ def slurm(tmp_path_factory):
             pytest.fail(f"the one-node cluster never became idle:\n{logs}")
         yield env
     finally:
-        for pidfile in reversed(started):
-            _kill_pidfile(pidfile)
-        _kill_stepds(d)
+        _stop_cluster(d, started)
 
 
 def _alive(run_dir: Path, want: set[str]) -> dict | None:
@@ -153,13 +163,19 @@ def _job_state(env: dict, job: str) -> dict[str, str]:
     return dict(f.split("=", 1) for f in out.stdout.split() if "=" in f)
 
 
-def _wait(what: str, check, seconds: float, poll: float = 1.0):
+def _tails(folder: Path) -> str:
+    """The end of the job's output and of every role log, for failure messages."""
+    files = sorted(folder.glob("job-*.out")) + sorted(folder.glob("run/logs/*.log"))
+    return "\n".join(f"--- {f.name}\n{f.read_text(errors='replace')[-1500:]}" for f in files)
+
+
+def _wait(what: str, check, seconds: float, folder: Path, poll: float = 1.0):
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         if value := check():
             return value
         time.sleep(poll)
-    pytest.fail(f"timed out after {seconds:.0f} s waiting for {what}")
+    pytest.fail(f"timed out after {seconds:.0f} s waiting for {what}\n{_tails(folder)}")
 
 
 def _left_running(run_dir: Path) -> list[int]:
@@ -189,20 +205,29 @@ def test_batch_script_trains_survives_a_cancelled_actor_step_and_stops(slurm, tm
     out_file = tmp_path / f"job-{job}.out"
     try:
         want = {"replay/0", "learner/0", "actor/0", "actor/1"}
-        _wait("config.yaml", (run_dir / "config.yaml").is_file, 60, 0.5)
-        first = _wait("all roles alive", lambda: _alive(run_dir, want), 90)
+        _wait("config.yaml", (run_dir / "config.yaml").is_file, 60, tmp_path, 0.5)
+        first = _wait("all roles alive", lambda: _alive(run_dir, want), 90, tmp_path)
         cancelled = _steps(slurm, job)["actors"]
         subprocess.run(["scancel", cancelled], env=slurm, check=True)
         restarted = _wait(
-            "a new actors step", lambda: (s := _steps(slurm, job).get("actors")) != cancelled and s, 30, 0.5
+            "a new actors step",
+            lambda: (s := _steps(slurm, job).get("actors")) != cancelled and s,
+            30,
+            tmp_path,
+            0.5,
         )
-        _wait("the job's end", lambda: _job_state(slurm, job).get("JobState") in ("COMPLETED", "FAILED"), 150)
+        _wait(
+            "the job's end",
+            lambda: _job_state(slurm, job).get("JobState") in ("COMPLETED", "FAILED"),
+            150,
+            tmp_path,
+        )
     finally:
         if _job_state(slurm, job).get("JobState") in ("RUNNING", "PENDING"):
             subprocess.run(["scancel", job], env=slurm)
     output = out_file.read_text()
     state = _job_state(slurm, job)
-    assert (state["JobState"], state["ExitCode"]) == ("COMPLETED", "0:0"), output[-3000:]
+    assert (state["JobState"], state["ExitCode"]) == ("COMPLETED", "0:0"), _tails(tmp_path)
     assert (
         "starting it again (1/" in output and f"stopped: time budget reached ({BUDGET_MINUTES} min)" in output
     )
