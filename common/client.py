@@ -1,10 +1,11 @@
 """The robot side of ``asrse3 serve``: a small client without torch (numpy, zenoh, msgpack only).
 
     from common.client import PolicyClient, in_hand_image
+    from common.config import EnvConfig
     from common.geometry import heightmap_from_points
 
     with PolicyClient("tcp/192.168.1.20:7448") as policy:          # where `asrse3 serve --listen` listens
-        heightmap = heightmap_from_points(points_xyz, policy.workspace)   # metres, workspace frame
+        heightmap = heightmap_from_points(points_xyz, EnvConfig())  # metres, workspace frame
         reply = policy.act(heightmap, holding=False)
         reply.pose       # {"x", "y", "z", "theta", "phi", "psi"}: metres / radians, workspace frame
         reply.primitive  # "pick" (hand empty) or "place" (holding)
@@ -56,7 +57,7 @@ class PolicyClient:
         self.key = Keys(run).serve_act(name)
         self.endpoint, self.timeout = endpoint, timeout
         self.session = open_session(TransportConfig(connect=[endpoint], shared_memory=False))
-        self.workspace: dict[str, Any] = {}
+        self.workspace: dict[str, Any] = {}  # the server's workspace, from its latest reply
         self._request = 0
 
     def act(

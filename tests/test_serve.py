@@ -7,6 +7,8 @@ test compares the demo's success with ``asrse3 eval`` on the same seeds.
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -14,7 +16,7 @@ import numpy as np
 import pybullet as p
 import pytest
 import torch
-from conftest import block_scene, run_cli, tiny_config
+from conftest import ROOT, block_scene, run_cli, tiny_config
 
 from actor.evaluate import evaluate
 from actor.policy import ActorPolicy
@@ -191,3 +193,12 @@ def test_demo_plays_2s_through_the_client_with_the_checkpoints_success_rate(chec
     assert summary["mean_length"] == pytest.approx(reference["mean_length"])
     assert summary["failures"] == reference["failures"]
     assert summary["checkpoint"]["step"] == 7 and summary["latency_ms_p50"] > 0
+
+
+def test_the_robot_client_imports_without_torch_or_pybullet():
+    code = (
+        "import sys, common.client, common.geometry; print(sorted({'torch', 'pybullet'} & set(sys.modules)))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
