@@ -85,7 +85,7 @@ class Field:
     integral: bool = False
     store: str | None = None
 
-    @property
+    @functools.cached_property
     def batch_names(self) -> tuple[str, ...]:
         """The names this field has in a batch: ``name``, and ``next_name`` for a frame field."""
         return (self.name, f"next_{self.name}") if self.frame else (self.name,)
@@ -94,7 +94,7 @@ class Field:
     def store_dtype(self) -> np.dtype:
         return np.dtype("float16" if self.image else self.store or self.dtype)
 
-    @property
+    @functools.cached_property
     def wire_dtypes(self) -> tuple[str, ...]:
         """The array dtypes accepted for this field on the wire and on disk."""
         dt = np.dtype(self.dtype)
@@ -115,7 +115,7 @@ class Field:
         if arr.dtype == np.float16 and ceiling is not None and int(arr.view(np.uint16).max()) <= ceiling:
             return None  # every value is a non-negative float16 no larger than the bound (NaN/inf are larger)
         a = arr.astype(np.float32) if arr.dtype == np.float16 else arr
-        high = None if self.high is None else np.asarray(self.high)
+        high = self._high
         if high is not None and high.ndim == 0 and not self.integral:
             if self.low <= a.min() and a.max() <= high:
                 return None
@@ -124,6 +124,10 @@ class Field:
         if high is None:
             return None
         return self._out_of_bounds(a, high, label)
+
+    @functools.cached_property
+    def _high(self) -> np.ndarray | None:
+        return None if self.high is None else np.asarray(self.high)
 
     @functools.cached_property
     def _half_ceiling(self) -> int | None:
@@ -178,6 +182,7 @@ class TransitionSchema:
     def batch_shape(self, batch_name: str, rows: int) -> tuple[int, ...]:
         return (rows, *self.field(batch_name).shape)
 
+    @functools.cached_property
     def row_bytes(self) -> int:
         """Bytes of one transition at full (float32/int64) width, every frame field counted twice."""
         return sum(math.prod(f.shape) * np.dtype(f.dtype).itemsize * len(f.batch_names) for f in self.fields)
@@ -269,6 +274,13 @@ class WireSpec:
     @functools.cached_property
     def schema(self) -> TransitionSchema:
         return TransitionSchema(_base_fields(self) + self.extra_fields)
+
+
+@functools.cache
+def default_schema() -> TransitionSchema:
+    """The built-in fields at the default sizes: what encoders use when no run schema is given (encoding
+    needs only the names, kinds and dtypes, which every run shares)."""
+    return WireSpec().schema
 
 
 def _base_fields(spec: WireSpec) -> tuple[Field, ...]:

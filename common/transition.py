@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from common.schema import TransitionSchema, WireSpec, in_hand_channels, value
+from common.schema import TransitionSchema, default_schema, in_hand_channels, value
 
 __all__ = ["Observation", "Transition", "TransitionBatch", "in_hand_channels", "observation", "transition"]
 
@@ -108,7 +108,7 @@ class TransitionBatch:
     @staticmethod
     def stack(transitions: Sequence[Transition], schema: TransitionSchema | None = None) -> TransitionBatch:
         """The batch of ``transitions`` in the schema's dtypes (default: the built-in fields)."""
-        schema = schema or WireSpec().schema
+        schema = schema or default_schema()
         arrays = {}
         for f in schema.frame_fields:
             arrays[f.name] = np.stack([value(t.obs, f.name) for t in transitions]).astype(f.dtype)

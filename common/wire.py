@@ -51,7 +51,15 @@ from common import compression
 from common.compression import CompressionError, is_compressed
 from common.errors import Asrse3Error
 from common.keys import check_chunk
-from common.schema import FLOAT16_TOLERANCE, IN_HAND_SIZE, MAX_COUNTER, Field, TransitionSchema, WireSpec
+from common.schema import (
+    FLOAT16_TOLERANCE,
+    IN_HAND_SIZE,
+    MAX_COUNTER,
+    Field,
+    TransitionSchema,
+    WireSpec,
+    default_schema,
+)
 from common.schema import half_if_close as _half_if_close
 from common.schema import value as _value
 from common.transition import Observation, Transition, TransitionBatch, observation, transition
@@ -88,7 +96,7 @@ class WireError(Asrse3Error, ValueError):
 
 def transition_max_bytes(spec: WireSpec) -> int:
     """The largest a valid transition message of ``spec`` can be (full-width arrays plus envelope slack)."""
-    return spec.schema.row_bytes() + 64 * 1024
+    return spec.schema.row_bytes + 64 * 1024
 
 
 # -- framing ----------------------------------------------------------------------------------------------
@@ -328,7 +336,7 @@ def encode_transition(
 ) -> bytes:
     """The ``transition`` message of ``tr`` (fields of ``schema``, default the built-in ones); ``outcome``
     only on the last transition of an episode."""
-    schema = schema or WireSpec().schema
+    schema = schema or default_schema()
     msg: dict[str, Any] = {
         "v": VERSION,
         "kind": "transition",
@@ -481,7 +489,7 @@ def encode_batch(
     schema: TransitionSchema | None = None,
 ) -> bytes:
     """The ``batch`` message of the ``schema``'s arrays of ``batch`` (images under the float16 policy)."""
-    schema = schema or WireSpec().schema
+    schema = schema or default_schema()
     arrays = {name: _encode_rows(schema.field(name), batch.arrays[name]) for name in schema.batch_names}
     arrays |= {
         "ids": pack_array(np.asarray(ids, dtype=np.int64)),
