@@ -63,9 +63,8 @@ def half_if_close(arr: np.ndarray) -> np.ndarray:
         half = arr.astype(np.float16)
         if arr.size == 0:
             return half
-        close = (
-            np.isfinite(half).all() and float(np.abs(half.astype(np.float32) - arr).max()) < FLOAT16_TOLERANCE
-        )
+        # NaN input or a float16 overflow (inf) makes the error NaN or inf, which fails the comparison.
+        close = float(np.abs(half.astype(np.float32) - arr).max()) < FLOAT16_TOLERANCE
     return half if close else arr
 
 
