@@ -28,7 +28,8 @@ wire dtypes, per-row shape and value bounds. Kinds and their encoders / decoders
   / ``decode_control`` with command ``stop``, ``pause`` or ``resume``.
 
 Decoding treats every message as hostile and validates everything before anything is allocated or stored:
-the raw size (``MAX_MESSAGE_BYTES``, or a transition's own bound ``transition_max_bytes(spec)``), the zstd
+the raw and inflated size (``MAX_MESSAGE_BYTES``; 1 MiB for the small kinds, ``MAX_BYTES``; a transition's
+own bound ``transition_max_bytes(spec)``), the zstd
 framing and declared size, kind, version, the exact set of keys (``KEYS``: an unknown field is refused,
 never carried along), field types, dtypes, shapes, finite values, the schema's bounds (heights, reward in
 {0, 1}, action indices, step budget) and counters within ``[0, MAX_COUNTER]`` (2^53). Any problem raises
@@ -88,6 +89,8 @@ KEYS: dict[str, tuple[str, ...]] = {  # the top-level keys of each kind (transit
     "control": ("command", "target"),
 }
 _TENSOR_DTYPES = ("<f4", "<f2", "<f8", "<i8", "<i4", "|b1", "|u1")
+_SMALL = 1 << 20  # acks, requests, retries, stats and control messages are a few KB
+MAX_BYTES = {"ack": _SMALL, "sample_request": _SMALL, "retry": _SMALL, "stats": _SMALL, "control": _SMALL}
 
 
 class WireError(Asrse3Error, ValueError):
@@ -139,8 +142,8 @@ def _only(msg: dict[str, Any], allowed: tuple[str, ...], where: str = "") -> Non
         raise WireError(f"unknown field(s) {names}: this build defines only {', '.join(allowed)}")
 
 
-def _unpack_kind(data: bytes, kind: str, max_bytes: int = MAX_MESSAGE_BYTES) -> dict[str, Any]:
-    msg = _unpack(data, kind, max_bytes)
+def _unpack_kind(data: bytes, kind: str) -> dict[str, Any]:
+    msg = _unpack(data, kind, MAX_BYTES.get(kind, MAX_MESSAGE_BYTES))
     _only(msg, _ENVELOPE + KEYS[kind])
     return msg
 
