@@ -2,7 +2,7 @@
 scenes, transitions and batches.
 
 Test modules import the helpers with ``from conftest import ...`` (pytest puts ``tests/`` on ``sys.path``);
-the fixtures (``port``, ``tiny_cfg``, ``keep_torch_threads``) need no import.
+the fixtures (``expert_file``, ``port``, ``tiny_cfg``, ``keep_torch_threads``) need no import.
 """
 
 from __future__ import annotations
@@ -120,6 +120,17 @@ def episode(
         )
         for i in range(steps)
     ]
+
+
+@pytest.fixture(scope="session")
+def expert_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 2s expert dataset (64 transitions, seed 0) made once per test session by the real ``asrse3 expert``;
+    tests only read it (copy it first to change it)."""
+    out = tmp_path_factory.mktemp("expert") / "2s.expert"
+    args = ("--task", "2s", "--transitions", "64", "--workers", "1", "--seed", "0", "--out", str(out))
+    done = run_cli("expert", *args, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return out
 
 
 @pytest.fixture

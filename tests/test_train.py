@@ -13,8 +13,9 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
 from conftest import ROOT
+
+from common.rundir import RunDir
 
 
 def _role_args(run_dir: Path) -> dict[int, list[str]]:
@@ -25,7 +26,7 @@ def _role_args(run_dir: Path) -> dict[int, list[str]]:
             args = (proc / "cmdline").read_bytes().decode(errors="replace").split("\0")
         except OSError:
             continue
-        if proc.name.isdigit() and str(run_dir / "config.yaml") in args:
+        if proc.name.isdigit() and str(RunDir(run_dir).config) in args:
             found[int(proc.name)] = args
     return found
 
@@ -42,27 +43,6 @@ def _actor_pids(run_dir: Path, actor_id: int) -> list[int]:
     ]
 
 
-@pytest.fixture(scope="module")
-def expert_file(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("expert") / "2s.expert"
-    cmd = [
-        sys.executable,
-        "-m",
-        "common.cli",
-        "expert",
-        "--task",
-        "2s",
-        "--transitions",
-        "64",
-        "--workers",
-        "1",
-    ]
-    subprocess.run(
-        [*cmd, "--seed", "0", "--out", str(out)], check=True, cwd=ROOT, capture_output=True, timeout=300
-    )
-    return out
-
-
 def test_train_runs_restarts_an_actor_and_stops_on_budget(tmp_path, expert_file):
     run_dir = tmp_path / "run"
     cmd = [
@@ -77,7 +57,7 @@ def test_train_runs_restarts_an_actor_and_stops_on_budget(tmp_path, expert_file)
         deadline, picture = time.monotonic() + 90, {"alive": []}
         want = {"replay/0", "learner/0", "actor/0", "actor/1"}
         while time.monotonic() < deadline and not want <= set(picture["alive"]):
-            if not (run_dir / "config.yaml").is_file():
+            if not RunDir(run_dir).config.is_file():
                 time.sleep(0.5)
                 continue
             status = subprocess.run(
@@ -104,12 +84,12 @@ def test_train_runs_restarts_an_actor_and_stops_on_budget(tmp_path, expert_file)
     assert summary["stop_reason"].startswith("time budget")
     assert summary["episodes"] > 0
     assert summary["restarts"]["actor-1"] >= 1 and summary["restarts"]["learner"] == 0
-    full = json.loads((run_dir / "summary.json").read_text())
+    full = json.loads(RunDir(run_dir).summary.read_text())
     assert full["learner"].get("step", 0) > 0, "the learner never reported a training step"
     versions = [c["policy_version"] for c in full["curve"]]
     assert max(versions) > min(versions), "actors never acted with newer weights"
-    assert "incarnation 1" in (run_dir / "logs" / "actor-1.log").read_text()
-    assert (run_dir / "learner.ckpt").is_file(), "no checkpoint in the run folder"
+    assert "incarnation 1" in RunDir(run_dir).log("actor-1").read_text()
+    assert RunDir(run_dir).checkpoint.is_file(), "no checkpoint in the run folder"
     assert not _actor_pids(run_dir, 0) and not _actor_pids(run_dir, 1), "actors left running"
 
 
@@ -146,13 +126,13 @@ def test_rerun_in_the_same_folder_continues_the_run(tmp_path, expert_file):
     ]  # fmt: skip
     first = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert first.returncode == 0, first.stderr[-3000:]
-    before = json.loads((run_dir / "summary.json").read_text())
+    before = json.loads(RunDir(run_dir).summary.read_text())
     second = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert second.returncode == 0, second.stderr[-3000:]
-    after = json.loads((run_dir / "summary.json").read_text())
+    after = json.loads(RunDir(run_dir).summary.read_text())
     assert "continuing the run" in second.stderr
     # the replay restored the first run's table and stored the second run's transitions next to them
     assert after["replay"]["sizes"]["selfplay"] > before["replay"]["sizes"]["selfplay"] > 0
     assert after["replay"]["duplicates"] == 0
-    assert json.loads((run_dir / "incarnations.json").read_text()) == {"actor-0": 1}
+    assert json.loads(RunDir(run_dir).incarnations.read_text()) == {"actor-0": 1}
     assert after["learner"]["step"] > before["learner"]["step"]
