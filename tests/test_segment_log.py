@@ -5,9 +5,13 @@ from __future__ import annotations
 
 import logging
 import re
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from replay.segment_log import SegmentLog
 
@@ -133,8 +137,6 @@ def test_prune_keeps_the_newest_records(tmp_path):
 
 
 def test_a_pre_schema_log_still_replays():
-    from pathlib import Path
-
     from test_dataset import pre_schema_transitions
 
     from common.wire import WireSpec, decode_transition
@@ -150,3 +152,26 @@ def test_a_pre_schema_log_still_replays():
         np.allclose(m.transition.next_obs.heightmap, tr.next_obs.heightmap, atol=1e-4)
         for m, tr in zip(msgs, trs, strict=True)
     )
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 1 << 16), st.integers(1, 255)), min_size=1, max_size=6))
+def test_fuzz_damage_costs_only_the_damaged_records(flips):
+    """Any set of flipped bytes: replay never raises, yields only real records, and keeps every record whose
+    frame no flip touched."""
+    data = [noise(i, 40 + 7 * i) for i in range(8)]
+    with tempfile.TemporaryDirectory() as tmp:
+        log = _log_of(Path(tmp), data)
+        path = log.segments()[0]
+        raw = bytearray(path.read_bytes())
+        starts = [m.start() for m in re.finditer(b"SEGF", bytes(raw))][1:]  # the records' frames
+        spans = list(zip(starts, [*starts[1:], len(raw)], strict=True))
+        hit = set()
+        for pos, xor in flips:
+            pos %= len(raw)
+            raw[pos] ^= xor
+            hit |= {i for i, (a, b) in enumerate(spans) if a <= pos < b}
+        path.write_bytes(bytes(raw))
+        got = records(SegmentLog(tmp))
+    assert set(got) <= set(data)
+    assert [d for i, d in enumerate(data) if i not in hit] == [d for d in got if data.index(d) not in hit]
