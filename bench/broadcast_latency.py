@@ -66,7 +66,7 @@ def _actor(size: str, shm: bool, endpoint: str, repeats: int, ready: Event, out:
     session.close()
 
 
-def bench(size: str, shm: bool, repeats: int, interval: float) -> dict:
+def bench(size: str, shm: bool, repeats: int, interval: float, dtype: str = "fp32") -> dict:
     from common.config import load_config
     from common.keys import Keys
     from common.transport import DataPublisher, open_session
@@ -76,6 +76,8 @@ def bench(size: str, shm: bool, repeats: int, interval: float) -> dict:
     cfg = load_config(None, _overrides(size))
     learner = Policy(cfg, device="cpu")
     tensors = learner.weights()
+    if dtype == "fp16":  # half the bytes; the actor's fp32 parameters take the rounded values
+        tensors = {k: v.astype(np.float16) if v.dtype == np.float32 else v for k, v in tensors.items()}
     params = int(sum(t.size for t in tensors.values()))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     session = open_session(_transport(shm, listen=endpoint))
@@ -89,7 +91,7 @@ def bench(size: str, shm: bool, repeats: int, interval: float) -> dict:
     sent, encode_s, nbytes = {}, [], 0
     for version in range(1, repeats + 1):
         t0 = time.monotonic()
-        data = encode_weights(version, version * 100, learner.arch, tensors)
+        data = encode_weights(version, version * 100, learner.arch, tensors, bf16=dtype == "bf16")
         t1 = time.monotonic()
         pub.put(data)
         sent[version] = t1
@@ -109,6 +111,7 @@ def bench(size: str, shm: bool, repeats: int, interval: float) -> dict:
     return {
         "size": size,
         "transport": "shm" if shm else "tcp",
+        "dtype": dtype,
         "params": params,
         "message_mb": nbytes / 1e6,
         "sent": repeats,
@@ -124,18 +127,22 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", nargs="+", default=["compact", "paper"], choices=("compact", "paper"))
     ap.add_argument("--transports", nargs="+", default=["shm", "tcp"], choices=("shm", "tcp"))
+    ap.add_argument(
+        "--dtypes", nargs="+", default=["fp32"], choices=("fp32", "fp16", "bf16"), help="tensor precision"
+    )
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--interval", type=float, default=0.0, help="seconds between versions (default: auto)")
     args = ap.parse_args(argv)
     info = print_machine()
     rows = []
     for size in args.sizes:
-        for transport in args.transports:
+        for transport, dtype in ((t, d) for t in args.transports for d in args.dtypes):
             interval = args.interval or (0.2 if size == "compact" else 1.5)
-            rows.append(bench(size, transport == "shm", args.repeats, interval))
+            rows.append(bench(size, transport == "shm", args.repeats, interval, dtype))
             r = rows[-1]
             print(
-                f"{r['size']:>8} {r['transport']:>4} {r['params'] / 1e6:7.2f} M params {r['message_mb']:7.1f} MB  "
+                f"{r['size']:>8} {r['transport']:>4} {r['dtype']} {r['params'] / 1e6:7.2f} M params "
+                f"{r['message_mb']:7.1f} MB  "
                 f"applied {r['applied']}/{r['sent']}  encode p50 {r['encode']['p50_ms']:7.1f} ms  "
                 f"transfer p50 {r['transfer']['p50_ms']:7.1f} / p99 {r['transfer']['p99_ms']:7.1f} ms  "
                 f"apply p50 {r['apply']['p50_ms']:7.1f} ms  "

@@ -24,6 +24,8 @@ wire dtypes, per-row shape and value bounds. Kinds and their encoders / decoders
 - ``weights``: ``encode_weights(version, step, arch, tensors, phase=)`` / ``decode_weights(data) -> Weights``
   with a crc32 ``checksum`` over the tensor bytes in name order; ``phase`` is the learner's phase when it
   took the snapshot (``pretrain`` / ``selfplay``): actors play self-play only with ``selfplay`` weights.
+  ``bf16=True`` sends float32 tensors as bfloat16 (array dtype tag ``bf16``: half the bytes; decoded to
+  float32 exactly), which the learner uses when the chain runs in bf16 autocast.
 - ``stats``: ``encode_stats(role, ident, data)`` / ``decode_stats``; ``control``: ``encode_control(command)``
   / ``decode_control`` with command ``stop``, ``pause`` or ``resume``.
 
@@ -596,6 +598,27 @@ def tensors_checksum(tensors: dict[str, np.ndarray]) -> int:
     return _packed_checksum({name: pack_array(t) for name, t in tensors.items()})
 
 
+BF16 = "bf16"  # dtype tag of bfloat16 tensors: the upper 16 bits of float32, little-endian (numpy has none)
+
+
+def pack_bf16(arr: np.ndarray) -> list[Any]:
+    """``[BF16, shape, bytes]`` of a float32 array rounded to bfloat16, to nearest even as torch converts."""
+    bits = np.ascontiguousarray(arr, dtype=np.float32).view(np.uint32).astype(np.uint64)
+    upper = ((bits + 0x7FFF + ((bits >> 16) & 1)) >> 16).astype("<u2")
+    return [BF16, list(np.shape(arr)), upper.tobytes()]
+
+
+def _unpack_tensor(item: Any, name: str) -> np.ndarray:
+    """A weights tensor: any of ``_TENSOR_DTYPES``, or a ``BF16`` one widened to float32 (exactly)."""
+    if isinstance(item, (list, tuple)) and len(item) == 3 and item[0] == BF16:
+        upper = unpack_array(["<u2", item[1], item[2]], name, ("<u2",))
+        arr = (upper.astype(np.uint32) << 16).view(np.float32)
+        if not np.isfinite(arr).all():
+            raise WireError(f"field '{name}': holds NaN or infinite values")
+        return arr
+    return unpack_array(item, name, _TENSOR_DTYPES)
+
+
 def encode_weights(
     version: int,
     step: int,
@@ -603,10 +626,16 @@ def encode_weights(
     tensors: dict[str, np.ndarray],
     compress: bool = False,
     phase: str = "selfplay",
+    bf16: bool = False,
 ) -> bytes:
+    """The weights message; ``bf16`` sends float32 tensors as bfloat16 (half the bytes), for actors whose
+    chain runs in bf16 autocast anyway."""
     if phase not in PHASES:
         raise ValueError(f"weights phase must be one of {PHASES}, got {phase!r}")
-    packed = {name: pack_array(t) for name, t in tensors.items()}
+    packed = {
+        name: pack_bf16(t) if bf16 and np.asarray(t).dtype == np.float32 else pack_array(t)
+        for name, t in tensors.items()
+    }
     msg = {
         "v": VERSION,
         "kind": "weights",
@@ -627,7 +656,7 @@ def decode_weights(data: bytes) -> Weights:
     for name, item in raw.items():
         if not isinstance(name, str):
             raise WireError("field 'tensors': tensor names must be strings")
-        tensors[name] = unpack_array(item, f"tensors.{name}", _TENSOR_DTYPES)
+        tensors[name] = _unpack_tensor(item, f"tensors.{name}")
     checksum = _int(msg, "checksum", hi=0xFFFFFFFF)
     actual = _packed_checksum(raw)
     if actual != checksum:

@@ -53,8 +53,10 @@ STATS_SECONDS = 1.0
 class WeightsServer:
     """Thread that encodes and publishes weight snapshots and answers ``weights/latest`` with the newest."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, arch: str, compress: bool) -> None:
-        self.arch, self.compress = arch, compress
+    def __init__(
+        self, session: zenoh.Session, keys: Keys, arch: str, compress: bool, bf16: bool = False
+    ) -> None:
+        self.arch, self.compress, self.bf16 = arch, compress, bf16  # bf16: half-size tensors (wire.pack_bf16)
         self._pub = DataPublisher(session, keys.weights, block=True)
         self._queryable = QueueQueryable(session, keys.weights_latest)
         self._pending: tuple[int, int, dict[str, np.ndarray]] | None = None
@@ -79,7 +81,7 @@ class WeightsServer:
         if pending is None:
             return
         version, step, tensors = pending
-        data = encode_weights(version, step, self.arch, tensors, compress=self.compress)
+        data = encode_weights(version, step, self.arch, tensors, compress=self.compress, bf16=self.bf16)
         self._pub.put(data)
         self.latest, self.latest_version = data, version
         self.published += 1
@@ -141,7 +143,11 @@ class LearnerService(Service):
             self.source = ReplayBatches(
                 rt.session, rt.keys, self.spec, lc.batch_size, lc.pretrain_steps, timeout=5.0
             )
-            self.weights = rt.enter(WeightsServer(rt.session, rt.keys, self.agent.arch, cfg.transport.zstd))
+            # CPU actors run the chain in bf16 autocast unless learner.precision is fp32: bf16 weights suffice
+            bf16 = cfg.learner.precision != "fp32"
+            self.weights = rt.enter(
+                WeightsServer(rt.session, rt.keys, self.agent.arch, cfg.transport.zstd, bf16)
+            )
             rt.announce()
         self.stats_timer = Periodic(STATS_SECONDS)
         self.weights_timer = Periodic(lc.weights_every, clock=lambda: self.agent.step)

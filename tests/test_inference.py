@@ -76,6 +76,34 @@ def test_batched_chain_returns_exactly_the_local_actions(space, precision):
     assert len({tuple(a) for a in actions}) > 1  # the observations really differ
 
 
+def test_bf16_broadcast_halves_the_message_and_keeps_local_equal_to_remote():
+    """The learner sends bf16 weights when actors run in bf16 autocast: half the bytes, decoded exactly to the
+    values torch's bf16 conversion gives, and the local and the batched chain act identically on them."""
+    from common.wire import decode_weights
+
+    cfg = tiny_config("env.action_space=6dof", "inference.device=cpu")
+    torch.manual_seed(0)
+    agent = Agent(cfg)
+    full = encode_weights(1, 0, agent.arch, agent.weights())
+    half = encode_weights(1, 0, agent.arch, agent.weights(), bf16=True)
+    assert len(half) < 0.52 * len(full)
+    decoded = decode_weights(half)
+    for name, value in agent.weights().items():
+        expected = torch.from_numpy(value).to(torch.bfloat16).float().numpy()
+        np.testing.assert_array_equal(decoded.tensors[name], expected, err_msg=name)
+    local = ActorPolicy(cfg, threads=None)
+    local.apply(half)
+    server = BatchedPolicy(cfg)
+    server.apply(decoded)
+    obs = _observations(cfg, 8, seed=9)
+    actions, qs = server.act([ActRequest("a", i, o) for i, o in enumerate(obs)])
+    np.testing.assert_array_equal(actions, np.concatenate([local.act(o).actions for o in obs]))
+    exact = ActorPolicy(cfg, threads=None)
+    exact.apply(full)
+    q_full = np.stack([exact.act(o).q_values[-1][0] for o in obs])
+    assert np.abs(q_full - qs[-1]).max() < 1e-2  # bf16 autocast already rounds most weights this way
+
+
 # -- an in-process server on a hub session --------------------------------------------------------------
 class Hub:
     """The test's Zenoh session (others connect to it) answering ``weights/latest`` with ``self.weights``."""
