@@ -603,9 +603,15 @@ BF16 = "bf16"  # dtype tag of bfloat16 tensors: the upper 16 bits of float32, li
 
 def pack_bf16(arr: np.ndarray) -> list[Any]:
     """``[BF16, shape, bytes]`` of a float32 array rounded to bfloat16, to nearest even as torch converts."""
-    bits = np.ascontiguousarray(arr, dtype=np.float32).view(np.uint32).astype(np.uint64)
-    upper = ((bits + 0x7FFF + ((bits >> 16) & 1)) >> 16).astype("<u2")
-    return [BF16, list(np.shape(arr)), upper.tobytes()]
+    arr = np.ascontiguousarray(arr, dtype=np.float32)
+    bits = arr.view(np.uint32)
+    rounded = (bits >> 16) & 1
+    rounded += 0x7FFF
+    rounded += bits  # finite values cannot overflow; NaN and inf are truncated below (decoders refuse them)
+    rounded >>= 16
+    if not np.isfinite(arr).all():
+        rounded = np.where(np.isfinite(arr), rounded, bits >> 16)
+    return [BF16, list(arr.shape), rounded.astype("<u2").tobytes()]
 
 
 def _unpack_tensor(item: Any, name: str) -> np.ndarray:
