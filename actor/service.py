@@ -22,8 +22,8 @@ acks on ``acks/<actor>``) tagged with policy version, actor id, incarnation, epi
 episode an ``EpisodeResult`` goes out on ``stats/actor/<id>`` (``common.statkeys.ActorStat``): success,
 length, task, reward, invalid_reason (``"step cap"`` when the budget ran out), policy_version, epsilon and
 throughput; for ``expert`` episodes success means a valid demonstration was sent, and length is its
-transition count. Presence: the liveliness token ``alive/actor/<id>``. Rerun frames via ``common.viz`` every
-``viz.every`` steps for the first ``viz.actors`` actors. On stop the outbox is flushed (waits up to
+transition count. Presence: the liveliness token ``alive/actor/<id>``. Rerun frames via ``common.viz``: every step of
+every ``viz.every``-th episode of the first ``viz.actors`` actors. On stop the outbox is flushed (waits up to
 ``flush_seconds`` for acks) before the session closes; the summary (with the run ``outcome``) is left in the
 run folder (``RunDir.actor_summary``).
 
@@ -196,7 +196,7 @@ class ActorService(Service):
                 rt.enter(WeightsClient(rt.session, rt.keys, learned, rt.stop, self.name)) if learned else None
             )
             self.remote = rt.enter(RemotePolicy(rt.session, cfg, self.name)) if remote else None
-            self.viz = rt.enter(Viz(cfg.viz, cfg.run.name, "actor", self.id))
+            self.viz = rt.enter(Viz(cfg.viz, cfg.run.name, "actor", self.id, grid=self.grid))
             rt.announce()
             self.sender = rt.enter(
                 TransitionSender(
@@ -248,12 +248,12 @@ class ActorService(Service):
                     self.sender.unacked,
                 )
 
-    def _log_frame(self, obs: Observation, action: np.ndarray, result: ActResult | None) -> None:
-        if result is None or not self.viz.wants_frame(self.steps):
+    def _log_frame(
+        self, obs: Observation, action: np.ndarray, result: ActResult | None, episode: int
+    ) -> None:
+        if result is None or not self.viz.wants_episode(episode):
             return
-        levels = {f"q{i + 2}": q[0] for i, q in enumerate(result.q_values[1:])}
-        pixel = (int(action[0]), int(action[1]))
-        self.viz.log_actor_step(self.steps, obs.heightmap, obs.in_hand, result.q_values[0][0], pixel, levels)
+        self.viz.log_step(obs.heightmap, obs.in_hand, [q[0] for q in result.q_values], action)
 
     def _selfplay_episode(self, episode: int) -> EpisodeResult | None:
         """One construction episode; None when a stop interrupted it before its end."""
@@ -278,7 +278,7 @@ class ActorService(Service):
             tr = Transition(obs, action, reward, done, next_obs, env.max_steps - env.steps, False)
             if not self._send(tr, episode, t, version):
                 return None
-            self._log_frame(obs, action, result)
+            self._log_frame(obs, action, result, episode)
             self.steps += 1
             obs, t = next_obs, t + 1
         invalid = info.get("invalid_reason") or (None if info.get("success") else STEP_CAP)
@@ -316,6 +316,7 @@ class ActorService(Service):
             ActorStat.UNACKED: self.sender.unacked,
         }
         self.runtime.publish_stats(result.stats(**tags))
+        self.viz.log_episode(result.success, result.length)
         return result
 
     # -- main loop ----------------------------------------------------------------------------------

@@ -213,8 +213,11 @@ class VizConfig:
     enabled: bool = False  # log to Rerun (a viewer with connect, else a file with save)
     connect: str = ""  # gRPC url of a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy
     save: str = ""  # .rrd path; used when connect is empty
-    every: int = 10  # log every N-th actor step (≈ 6 ms a frame here: every 10th costs ~2 %)
+    every: int = 10  # log all steps (picks and places) of every N-th episode of a sampled actor
     actors: int = 1  # how many actors (ids 0..n-1) log images
+    grpc_port: int = 9876  # --viewer: port of the gRPC server asrse3 train serves and every role streams to
+    web_port: int = 9090  # --viewer web: port of the web viewer page
+    server_memory: str = "1GiB"  # --viewer: data the gRPC server keeps for a viewer that connects late
 
 
 @dataclass

@@ -31,11 +31,14 @@ import math
 import os
 import re
 import signal
+import sys
 import threading
 import time
 from collections import deque
 from pathlib import Path
 from typing import Any
+
+from common.cli import add_config_args, command, load_args_config
 
 log = logging.getLogger(__name__)
 
@@ -176,6 +179,29 @@ class MetricsRecorder:
             self._flush()
             self._tb.close()
             self._csv_file.close()
+        if self.viz is not None:
+            self.viz.close()
+
+
+def open_recorder(cfg: Any, run_root: str | Path) -> MetricsRecorder:
+    """The recorder ``asrse3 train`` runs: into ``<run>/metrics``, and into Rerun when ``viz.enabled``."""
+    from common.viz import Viz
+
+    viz = Viz(cfg.viz, cfg.run.name, "supervisor") if cfg.viz.enabled else None
+    return MetricsRecorder(Path(run_root) / "metrics", cfg.run.success_window, viz=viz)
+
+
+def finish(recorder: MetricsRecorder, run_root: str | Path, window: int) -> None:
+    """Close ``recorder`` and write the run's plots next to its metrics (a plot failure costs one line)."""
+    from common.plot import plot_runs
+
+    recorder.close()
+    try:
+        paths = plot_runs([run_root], recorder.dir, window)
+    except (OSError, ValueError) as exc:
+        print(f"asrse3: no plots for {run_root}: {exc}", file=sys.stderr)
+        return
+    print(f"asrse3: plots in {', '.join(str(p) for p in paths)}", file=sys.stderr)
 
 
 def subscribe(session: Any, keys: Any, recorder: MetricsRecorder) -> Any:
@@ -193,9 +219,9 @@ def subscribe(session: Any, keys: Any, recorder: MetricsRecorder) -> Any:
     return session.declare_subscriber(keys.stats_all, on_sample)
 
 
+@command("asrse3 metrics")
 def metrics_main(argv: list[str] | None = None) -> int:
     """``asrse3 metrics``: record a run's stats into ``<run dir>/metrics`` until Ctrl-C or SIGTERM."""
-    from common.config import load_config
     from common.keys import Keys
     from common.transport import open_session
 
@@ -204,12 +230,11 @@ def metrics_main(argv: list[str] | None = None) -> int:
         description="record every role's stats of a run as TensorBoard event files and CSV "
         "(<run dir>/metrics); `asrse3 train` does this itself",
     )
-    p.add_argument("--config", required=True, help="the run's config YAML")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    add_config_args(p, required=True)
     p.add_argument("--run-dir", required=True, help="the run folder the metrics go into")
     p.add_argument("--seconds", type=float, default=0.0, help="stop after this long (default: until stopped)")
     args = p.parse_args(argv)
-    cfg = load_config(args.config, args.set)
+    cfg = load_args_config(args)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

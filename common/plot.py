@@ -24,11 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
+from common.cli import command
 from common.episodes import moving_average, read_episodes
 from common.metrics import CSV_FIELDS, CSV_NAME
 
 FIGURES = ("success.png", "losses.png", "throughput.png")
-EPISODES_NAME = "episodes.csv"  # common.episodes' per-episode records in the run folder
+EPISODES_NAME = "episodes.csv"
+GAP_MINUTES = 0.5  # no rate for this long: the run was not running (stats come every second)  # common.episodes' per-episode records in the run folder
 
 
 @dataclass
@@ -146,6 +148,15 @@ def plot_losses(runs: list[RunData], path: Path) -> None:
     plt.close(fig)
 
 
+def _broken(
+    minutes: np.ndarray, values: np.ndarray, gap: float = GAP_MINUTES
+) -> tuple[np.ndarray, np.ndarray]:
+    """The series with a NaN wherever no point came for ``gap`` minutes (between two invocations of a
+    continued run), so that the line breaks there instead of bridging the pause."""
+    cut = np.nonzero(np.diff(minutes) > gap)[0] + 1
+    return np.insert(minutes, cut, np.nan), np.insert(values.astype(np.float64), cut, np.nan)
+
+
 def plot_throughput(runs: list[RunData], path: Path) -> None:
     import matplotlib.pyplot as plt
 
@@ -161,7 +172,7 @@ def plot_throughput(runs: list[RunData], path: Path) -> None:
             for tag in tags:
                 if (s := run.scalars.get(tag)) is not None and len(s.value):
                     label = run.name if len(tags) == 1 else f"{run.name} {tag.rsplit('/', 1)[1]}"
-                    ax.plot((s.wall - run.t0) / 60.0, s.value, label=label, lw=1.0)
+                    ax.plot(*_broken((s.wall - run.t0) / 60.0, s.value), label=label, lw=1.0)
     _finish(fig, list(axes), path)
     plt.close(fig)
 
@@ -181,6 +192,7 @@ def plot_runs(roots: list[str | Path], out: str | Path, window: int = 1000) -> l
     return paths
 
 
+@command("asrse3 plot")
 def plot_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="asrse3 plot",

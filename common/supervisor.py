@@ -21,7 +21,6 @@ import ctypes
 import ctypes.util
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -39,11 +38,13 @@ from common.cli import EXIT_USAGE, ROLE_CHECKS, add_config_args, command, resolv
 from common.config import Config, load_config
 from common.errors import UsageError
 from common.keys import Keys
+from common.metrics import finish, open_recorder
 from common.progress import Progress
 from common.rundir import RunDir
 from common.runtime import RunOutcome, Stop, install_stop_signals
 from common.statkeys import ActorStat, LearnerStat
 from common.transport import free_port
+from common.webviewer import VIEWER_MODES, Viewer, prepare_viz
 
 __all__ = ["RunStats", "Supervisor", "free_port", "prepare_run", "train_main"]
 
@@ -51,7 +52,6 @@ MAX_RESTARTS = 5
 LOG_TAIL_LINES = 12  # lines of a failed role's log shown on the console
 # On one host the actors yield the CPU to the learner: with few cores, full-speed actors would starve it.
 ACTOR_NICE = 10
-VIEWER_GRPC = "rerun+http://127.0.0.1:9876/proxy"
 
 
 _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
@@ -214,8 +214,21 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--minutes", type=float, default=0.0, help="stop after this much wall time")
     p.add_argument("--run-dir", help="run folder (default <run.out_dir>/<run.name>)")
     p.add_argument("--expert", help="expert dataset file for the replay (replay.expert_path)")
-    p.add_argument("--viewer", action="store_true", help="spawn a Rerun viewer and stream to it")
-    p.add_argument("--rerun-save", metavar="RRD", help="record Rerun data to .rrd files instead of a viewer")
+    p.add_argument(
+        "--viewer",
+        nargs="?",
+        const="auto",
+        choices=VIEWER_MODES,
+        help="serve the run to a Rerun viewer: desktop (spawned), web (a url to open; the default without a "
+        "display) or auto",
+    )
+    p.add_argument(
+        "--rerun-save",
+        nargs="?",
+        const="",
+        metavar="RRD",
+        help="record Rerun data to .rrd files (default <run dir>/recordings/) instead of a viewer",
+    )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line at the end")
     return p.parse_args(argv)
 
@@ -226,10 +239,6 @@ def _effective_config(args: argparse.Namespace) -> Config:
         overrides.append(f"actor.count={args.actors}")
     if args.expert:
         overrides.append(f"replay.expert_path={Path(args.expert).resolve()}")
-    if args.viewer:
-        overrides += ["viz.enabled=true", f"viz.connect={VIEWER_GRPC}"]
-    elif args.rerun_save:
-        overrides += ["viz.enabled=true", f"viz.save={Path(args.rerun_save).resolve()}"]
     return load_config(args.config, overrides)
 
 
@@ -251,11 +260,8 @@ def train_main(argv: list[str] | None = None) -> int:
     run_dir = RunDir(RunDir.for_config(cfg, args.run_dir).root.resolve())
     check_run(cfg, run_dir, args.episodes, args.minutes)
     hub_port = free_port()
+    viewer = prepare_viz(cfg, run_dir.recordings, args.viewer, args.rerun_save)
     prepare_run(cfg, run_dir, hub_port)
-    viewer = None
-    if args.viewer:
-        rerun = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
-        viewer = subprocess.Popen([rerun], stdin=subprocess.DEVNULL, start_new_session=True)
     return Supervisor(cfg, run_dir, hub_port, args.episodes, args.minutes, args.json).run(viewer)
 
 
@@ -401,10 +407,12 @@ class Supervisor:
             except WireError:
                 return
             self.stats.on_stats(st.role, st.ident, st.data)
+            self.recorder.on_stats(st.role, st.ident, st.time, st.data)
 
         return hub.declare_subscriber(Keys(self.cfg.run.name).stats_all, on_sample)
 
-    def run(self, viewer: subprocess.Popen | None = None) -> int:
+    def run(self, viewer: Viewer | None = None) -> int:
+        self.recorder = open_recorder(self.cfg, self.run_dir.root)
         hub = _open_hub(self.cfg, self.hub_port)
         sub = self._subscribe_stats(hub)
         install_stop_signals(self.stop)
@@ -420,8 +428,9 @@ class Supervisor:
             self._shutdown()
             sub.undeclare()
             hub.close()
+            finish(self.recorder, self.run_dir.root, self.cfg.run.success_window)
             if viewer is not None:
-                print("asrse3 train: the Rerun viewer stays open; close it when done", file=sys.stderr)
+                viewer.close()
         return self._summarise(time.monotonic() - t0)
 
     def _shutdown(self, grace: float = 30.0) -> None:

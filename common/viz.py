@@ -161,7 +161,6 @@ class Viz:
         role: str,
         ident: int = 0,
         grid: ActionGrid | None = None,
-        level_names: list[str] | None = None,  # transitional: the roles' pre-runtime call, ignored
     ) -> None:
         self.cfg = cfg
         self.role, self.ident = role, ident
@@ -252,17 +251,6 @@ class Viz:
         self._now(learner_step)
         for path, value in values.items():
             self.rec.log(path, self.rr.Scalars(float(value)))
-
-    # -- transitional: the roles' calls before the runtime restructure; removed when they are hooked --
-    def wants_frame(self, step: int) -> bool:
-        return self.enabled and step % max(self.cfg.every, 1) == 0
-
-    def log_actor_step(self, step, heightmap, in_hand, q1, pixel, levels) -> None:  # noqa: ANN001
-        action = [pixel[0], pixel[1]] + [int(np.argmax(v)) for v in levels.values()]
-        self.log_step(heightmap, in_hand, [q1, *levels.values()], np.asarray(action))
-
-    def log_scalars(self, timeline: str, step: int, values: dict[str, float]) -> None:
-        self.log_curves(values, step if timeline == "learner_step" else None)
 
     def close(self) -> None:
         """Flush what is queued, waiting at most ``CLOSE_SECONDS``. A viewer that is gone costs no more here;

@@ -15,8 +15,10 @@ from __future__ import annotations
 
 import os
 import socket
+import subprocess
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
@@ -62,3 +64,65 @@ def serve(
     rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=grpc_url)
     local = grpc_url.replace("127.0.0.1", "localhost")
     return WebViewer(grpc_url, page_url(web_port, local), grpc_port, web_port, rec)
+
+
+VIEWER_MODES = ("auto", "desktop", "web")
+
+
+class Viewer:
+    """What ``asrse3 train --viewer`` runs in the supervisor: the gRPC server every role streams to (alive
+    until every role has stopped, so no role ever waits on a viewer), the web viewer or a spawned desktop
+    viewer connected to it. ``close`` never waits on the desktop viewer: it stays open for the user."""
+
+    def __init__(self, server: WebViewer, desktop: subprocess.Popen | None) -> None:
+        self.server, self.desktop = server, desktop
+
+    def close(self) -> None:
+        if self.desktop is not None and self.desktop.poll() is None:
+            print(
+                "asrse3 train: the Rerun viewer keeps what it received; close it when done", file=sys.stderr
+            )
+        self.server.rec.disconnect()
+
+
+def start_viewer(cfg: Any, mode: str, blueprint: Any = None) -> Viewer:
+    """Serve the run for ``mode`` and point ``cfg.viz`` at the server; prints where to look. Without a display
+    (``auto`` or ``desktop``) it serves the web viewer, with a one-line note."""
+    import shutil
+
+    if mode not in VIEWER_MODES:
+        raise ValueError(f"--viewer must be one of {', '.join(VIEWER_MODES)}, got {mode!r}")
+    if mode != "web" and not has_display():
+        print("asrse3 train: no display here (DISPLAY is unset), so serving the web viewer", file=sys.stderr)
+        mode = "web"
+    v = cfg.viz
+    server = serve(cfg.run.name, v.grpc_port, v.web_port, v.server_memory, blueprint)
+    v.enabled, v.connect = True, server.grpc_url
+    desktop = None
+    if mode == "desktop":
+        rerun = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+        desktop = subprocess.Popen(
+            [rerun, server.grpc_url], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL, start_new_session=True,
+        )  # fmt: skip
+        print(f"asrse3 train: Rerun viewer started, streaming from {server.grpc_url}", file=sys.stderr)
+    else:
+        print(server.hint(), file=sys.stderr, flush=True)
+    return Viewer(server, desktop)
+
+
+def prepare_viz(cfg: Any, recordings: Path, viewer: str | None, rerun_save: str | None) -> Viewer | None:
+    """``asrse3 train``'s Rerun set-up, written into ``cfg.viz`` before the roles read it: ``--viewer MODE``
+    serves (``start_viewer``); else ``--rerun-save [RRD]`` or ``viz.enabled`` records .rrd files, by default
+    into the run folder's ``recordings/``."""
+    from common.actions import grid_from_config
+    from common.viz import blueprint
+
+    if viewer is not None:
+        return start_viewer(cfg, viewer, blueprint(list(range(cfg.viz.actors)), grid_from_config(cfg.env)))
+    v = cfg.viz
+    if rerun_save is not None:
+        v.enabled, v.save = True, str(Path(rerun_save).resolve()) if rerun_save else ""
+    if v.enabled and not v.connect and not v.save:
+        v.save = str(Path(recordings) / f"{cfg.run.name}.rrd")
+    return None

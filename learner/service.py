@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from common.actions import grid_from_config
 from common.config import Config
 from common.keys import Keys
 from common.rundir import RunDir
@@ -138,8 +139,7 @@ class LearnerService(Service):
         self.runtime = RoleRuntime(cfg, "learner", 0, stop=stop, session=session)
         rt = self.runtime
         with rt.guard():
-            levels = [f"q{i + 1}" for i in range(len(self.agent.nets.spec.levels))]
-            self.viz = rt.enter(Viz(cfg.viz, cfg.run.name, "learner", level_names=levels))
+            self.viz = rt.enter(Viz(cfg.viz, cfg.run.name, "learner", grid=grid_from_config(cfg.env)))
             self.source = ReplayBatches(
                 rt.session, rt.keys, self.spec, lc.batch_size, lc.pretrain_steps, timeout=5.0
             )
@@ -212,7 +212,7 @@ class LearnerService(Service):
         values["learner/loss/total"] = m["loss"]
         if "td_error" in m:
             values["learner/td_error"] = m["td_error"]
-        self.viz.log_scalars("learner_step", self.agent.step, values)
+        self.viz.log_curves(values, self.agent.step)
 
     def _finished(self) -> bool:
         total = self.cfg.learner.total_steps
