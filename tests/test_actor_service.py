@@ -26,6 +26,7 @@ from conftest import free_port
 from common.config import TransportConfig, load_config
 from common.keys import Keys
 from common.rundir import RunDir
+from common.statkeys import ActorStat
 from common.transport import DataPublisher, QueueQueryable, QueueSubscriber, open_session
 from common.wire import (
     WireSpec,
@@ -119,11 +120,14 @@ class Harness:
         return any(r.ok is not None for r in replies)
 
     def episodes(self, n: int, timeout: float) -> list[dict]:
+        """The next ``n`` episode results on ``stats/actor/0`` (other stats, e.g. while waiting, skipped)."""
         out: list[dict] = []
 
         def more() -> bool:
             while (item := self.stats.get(timeout=0.05)) is not None:
-                out.append(decode_stats(item[1]).data)
+                data = decode_stats(item[1]).data
+                if ActorStat.SUCCESS in data:
+                    out.append(data)
             return len(out) >= n
 
         wait_for(more, timeout, f"{n} episode stats", self.proc, self.log)
