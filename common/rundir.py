@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.config import Config
+from common.errors import UsageError
 from common.keys import check_chunk
 
 
@@ -31,7 +32,11 @@ class RunDir:
         return cls(Path(run_dir) if run_dir else Path(cfg.run.out_dir) / cfg.run.name)
 
     def create(self) -> RunDir:
-        self.root.mkdir(parents=True, exist_ok=True)
+        """Make the folder (and its parents); a ``UsageError`` names it when that is impossible."""
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UsageError(f"cannot use '{self.root}' as the run folder: {exc.strerror or exc}") from exc
         return self
 
     @property

@@ -70,6 +70,13 @@ def test_train_refuses_a_bad_run_before_starting_any_role(tmp_path, args, needle
     assert not run_dir.exists(), "a role was started (the run folder exists)"
 
 
+def test_a_run_folder_that_cannot_be_made_is_one_line(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    args = ["--run-dir", str(blocker / "run"), "--set", "learner.pretrain_steps=0"]
+    _one_line_error(run_cli("train", "--config", DEFAULT, *args), "cannot use", "as the run folder")
+
+
 def test_continuing_a_run_with_another_model_is_refused(tmp_path):
     from learner.agent import Agent
     from learner.checkpoint import save_checkpoint
