@@ -140,8 +140,20 @@ stop_step() { # stop_step NAME: SIGTERM to the step's tasks, up to 60 s to finis
   echo "asrse3.sbatch: step $1 ($step) ignored SIGTERM for 60 s; cancelling it"
   scancel "$step"
 }
+stop_joined() { # SIGTERM to the actors of actors.sbatch jobs that joined this run; up to 60 s to flush
+  local jobs
+  jobs=$(ls "$ASRSE3_RUN_DIR/slurm/joined" 2>/dev/null | paste -sd,)
+  [ -n "$jobs" ] || return 0
+  scancel --signal=TERM $(echo "$jobs" | tr , ' ')
+  for _ in $(seq 120); do
+    [ -z "$(squeue -h -j "$jobs" -o %i 2>/dev/null)" ] && return 0
+    sleep 0.5
+  done
+}
 touch "$stopfile"
-for name in actors learner replay router; do # actors flush first, the learner checkpoints, then the rest
+stop_step actors # actors flush first, the learner checkpoints, then the rest
+stop_joined
+for name in learner replay router; do
   stop_step "$name"
 done
 wait

@@ -34,7 +34,12 @@ exec >>"$run/logs/$name.log" 2>&1
 
 child=
 stopping=0
-trap 'stopping=1; [ -n "$child" ] && kill -TERM "$child" 2>/dev/null' TERM INT
+on_stop() { # forward the first SIGTERM only: a second one would kill the role while it flushes or checkpoints
+  [ "$stopping" = 1 ] && return
+  stopping=1
+  [ -n "$child" ] && kill -TERM "$child" 2>/dev/null
+}
+trap on_stop TERM INT
 restarts=0
 while :; do
   cmd=("$ASRSE3_HOME/.venv/bin/asrse3" "$role" "${args[@]}")
