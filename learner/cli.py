@@ -13,10 +13,12 @@ from common.rundir import RunDir
 
 
 def check_config(cfg: Config, run_dir: RunDir) -> None:
-    """Refuse what would fail once the learner runs: pretraining without an expert dataset, and continuing a
-    run whose checkpoint was made for other networks than this config builds."""
+    """Refuse what would fail once the learner runs: a device this host lacks, pretraining without an expert
+    dataset, and continuing a run whose checkpoint was made for other networks than this config builds."""
     from learner.checkpoint import CheckpointError, check_arch, read_header
+    from learner.optim import resolve_device
 
+    resolve_device(cfg.learner.device)
     if cfg.learner.pretrain_steps > 0 and not cfg.replay.expert_path:
         raise ConfigError(
             f"learner.pretrain_steps is {cfg.learner.pretrain_steps} but there is no expert dataset: give "

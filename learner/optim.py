@@ -13,15 +13,17 @@ import contextlib
 import torch
 from torch import nn
 
+from common.config import ConfigError
+
 
 def resolve_device(device: str) -> torch.device:
     """``auto`` → CUDA when present, else CPU; ``cuda`` without a GPU is an error."""
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("learner.device is 'cuda' but no CUDA device is available")
+        raise ConfigError("learner.device is 'cuda' but no CUDA device is available (use auto or cpu)")
     if device not in ("cpu", "cuda"):
-        raise ValueError(f"learner.device must be auto, cpu or cuda, got {device!r}")
+        raise ConfigError(f"learner.device must be auto, cpu or cuda, got {device!r}")
     return torch.device(device)
 
 
@@ -32,7 +34,7 @@ def resolve_precision(precision: str, device: torch.device) -> torch.dtype | Non
         return torch.bfloat16
     if precision in ("fp32", "auto"):
         return None
-    raise ValueError(f"learner.precision must be auto, fp32 or bf16, got {precision!r}")
+    raise ConfigError(f"learner.precision must be auto, fp32 or bf16, got {precision!r}")
 
 
 def autocast(device: torch.device, dtype: torch.dtype | None) -> contextlib.AbstractContextManager:

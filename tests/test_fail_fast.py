@@ -13,6 +13,7 @@ import signal
 import time
 
 import pytest
+import torch
 from conftest import ROOT, run_cli, start_cli, tiny_config
 
 from common.rundir import RunDir
@@ -61,6 +62,11 @@ def test_yaml_and_path_mistakes_are_one_line(tmp_path):
         (["--set", "env.task=9z", "--set", "learner.pretrain_steps=0"], ["env.task", "unknown task '9z'"]),
         ([], ["learner.pretrain_steps is 300", "--expert"]),
         (["--expert", "/nonexistent/2s.expert", "--set", "learner.pretrain_steps=0"], ["does not exist"]),
+        pytest.param(
+            ["--set", "learner.device=cuda", "--set", "learner.pretrain_steps=0"],
+            ["learner.device is 'cuda' but no CUDA device"],
+            marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this host has a CUDA device"),
+        ),
     ],
 )
 def test_train_refuses_a_bad_run_before_starting_any_role(tmp_path, args, needles):
