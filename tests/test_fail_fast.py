@@ -76,6 +76,18 @@ def test_train_refuses_a_bad_run_before_starting_any_role(tmp_path, args, needle
     assert not run_dir.exists(), "a role was started (the run folder exists)"
 
 
+def test_an_endpoint_zenoh_refuses_is_one_line(port):
+    from common.config import TransportConfig
+    from common.transport import open_session
+
+    busy = open_session(TransportConfig(listen=[f"tcp/127.0.0.1:{port}"], shared_memory=False))
+    try:
+        proc = run_cli("replay", "--set", f'transport.listen=["tcp/127.0.0.1:{port}"]', timeout=60)
+    finally:
+        busy.close()
+    _one_line_error(proc, "asrse3 replay: cannot open a zenoh peer session", str(port), "transport.listen")
+
+
 def test_a_run_folder_that_cannot_be_made_is_one_line(tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
