@@ -2,7 +2,8 @@
 
 - ``Stop``, ``RunOutcome`` and ``Periodic`` do what the roles rely on;
 - the control listener obeys only messages for its role and counts bad ones;
-- a role whose constructor fails mid-way (after its session and liveliness token exist) leaves no session,
+- an actor, replay or learner whose constructor fails mid-way (after its session, and for the actor its
+  liveliness token, exist) leaves no session,
   no token and no open file behind;
 - the replay stops on SIGTERM (outcome ``stopped``, exit 0), on SIGINT (``interrupted``, exit 130) and on a
   control ``stop``, reporting the outcome the same way as every role (the summary's ``outcome``).
@@ -151,6 +152,25 @@ def test_replay_constructor_failing_after_its_session_closes_it_and_its_logs(hub
     _wait(lambda: not list(session.info.peers_zid()), 10, "the replay's session to close")
     assert _open_files_under(tmp_path / "replay") == []  # the segment logs were closed too
     assert sorted(p.name for p in (tmp_path / "replay").iterdir()) == ["expert", "selfplay"]
+    assert _tokens(session, Keys(cfg.run.name)) == []
+
+
+def test_learner_constructor_failing_after_its_session_closes_it(
+    hub, monkeypatch, tmp_path, keep_torch_threads
+):
+    import learner.service
+
+    session, transport = hub
+    cfg = tiny_config("run.name=ctor3", "learner.threads=1", *transport)
+
+    def failing_weights_server(*args, **kwargs):
+        _wait(lambda: bool(list(session.info.peers_zid())), 20, "the learner's session")
+        raise RuntimeError("no weights server today")
+
+    monkeypatch.setattr(learner.service, "WeightsServer", failing_weights_server)
+    with pytest.raises(RuntimeError, match="no weights server today"):
+        learner.service.LearnerService(cfg, tmp_path / "run")
+    _wait(lambda: not list(session.info.peers_zid()), 10, "the learner's session to close")
     assert _tokens(session, Keys(cfg.run.name)) == []
 
 
