@@ -3,8 +3,7 @@
 - ``Stop``, ``RunOutcome`` and ``Periodic`` do what the roles rely on;
 - the control listener obeys only messages for its role and counts bad ones;
 - an actor, replay or learner whose constructor fails mid-way (after its session, and for the actor its
-  liveliness token, exist) leaves no session,
-  no token and no open file behind;
+  liveliness token, exist) leaves no session, no token and no open file behind;
 - the replay stops on SIGTERM (outcome ``stopped``, exit 0), on SIGINT (``interrupted``, exit 130) and on a
   control ``stop``, reporting the outcome the same way as every role (the summary's ``outcome``).
 """
