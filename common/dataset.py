@@ -28,7 +28,7 @@ import numpy as np
 
 from common import compression
 from common.errors import Asrse3Error
-from common.framing import Damage, FramingError, Preamble, RecordFormat, scan_records
+from common.framing import Damage, FramingError, Preamble, RecordFormat, require_file, scan_records
 from common.schema import (
     FLOAT16_TOLERANCE,
     Field,
@@ -301,10 +301,7 @@ def _decode_arrays(raw: dict[str, Any], schema: TransitionSchema, rows: int, whe
 
 
 def _require_file(path: str | Path) -> Path:
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(f"dataset '{path}' does not exist")
-    return path
+    return require_file(path, "dataset", DatasetError)
 
 
 def scan_dataset(path: str | Path) -> DatasetScan:

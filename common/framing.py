@@ -16,6 +16,7 @@ is reported with the file name and the byte offset (``FramingError``).
 
 from __future__ import annotations
 
+import os
 import struct
 import zlib
 from collections.abc import Iterator
@@ -30,6 +31,23 @@ from common.errors import Asrse3Error
 
 class FramingError(Asrse3Error, ValueError):
     """A file whose framing does not parse; the message names the file and the byte offset."""
+
+
+def require_file(path: str | Path, what: str, error: type[Exception] = FramingError) -> Path:
+    """``path`` as a Path, or ``error`` saying that the ``what`` (e.g. "dataset") does not exist."""
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{what} '{path}' does not exist")
+    return path
+
+
+def fsync_dir(folder: Path) -> None:
+    """Make a rename or a new file in ``folder`` durable (fsync the directory entry)."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ import torch
 
 from common.config import Config
 from common.errors import Asrse3Error
-from common.framing import FramingError, Preamble
+from common.framing import FramingError, Preamble, fsync_dir, require_file
 from learner.networks import arch_hash, net_spec
 
 MAGIC = b"ASRSE3CK"
@@ -76,14 +76,6 @@ def restore_rng(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def _fsync_dir(folder: Path) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def save_checkpoint(
     path: str | Path,
     cfg: Config,
@@ -117,7 +109,7 @@ def save_checkpoint(
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
     return path
 
 
@@ -133,10 +125,7 @@ def _read_preamble_and_header(f: Any, path: Path) -> tuple[dict[str, Any], int]:
 
 
 def _require_file(path: str | Path) -> Path:
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint '{path}' does not exist")
-    return path
+    return require_file(path, "checkpoint", CheckpointError)
 
 
 def read_header(path: str | Path) -> Checkpoint:

@@ -42,7 +42,7 @@ from typing import Any
 import msgpack
 
 from common import compression
-from common.framing import Damage, Record, RecordFormat, scan_records
+from common.framing import Damage, Record, RecordFormat, fsync_dir, scan_records
 
 log = logging.getLogger(__name__)
 
@@ -188,7 +188,7 @@ class SegmentLog:
             os.fsync(f.fileno())
         os.link(path, aside)
         os.replace(tmp, path)
-        _fsync_dir(self.dir)
+        fsync_dir(self.dir)
         log.warning(
             "replay log %s: damaged; its bytes are kept as %s and the file now holds its %d intact frames",
             path,
@@ -252,11 +252,3 @@ class SegmentLog:
             self.sync()
             self._file.close()
             self._file = None
-
-
-def _fsync_dir(folder: Path) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
