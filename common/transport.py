@@ -32,6 +32,7 @@ import zenoh
 from common.cli import command
 from common.errors import TransportError
 from common.keys import Keys
+from common.security import apply_client_security
 from common.wire import BatchMessage, Retry, WireSpec, decode_sample_reply, encode_sample_request
 
 log = logging.getLogger(__name__)
@@ -59,6 +60,8 @@ def zenoh_config(transport_cfg: Any) -> zenoh.Config:
     if transport_cfg.shared_memory:
         pool = int(transport_cfg.shm_pool_mb) * 1024 * 1024
         conf.insert_json5("transport/shared_memory/transport_optimization/pool_size", str(pool))
+    if transport_cfg.security.enabled:
+        apply_client_security(conf, transport_cfg)  # TLS, mutual TLS, user/password (docs/security.md)
     return conf
 
 
@@ -246,6 +249,13 @@ def declare_alive(session: zenoh.Session, keys: Keys, role: str, ident: str | in
     return session.liveliness().declare_token(keys.alive(role, ident))
 
 
+def _open_router_file(path: str) -> zenoh.Session:
+    try:
+        return zenoh.open(zenoh.Config.from_file(path))
+    except zenoh.ZError as exc:
+        raise TransportError(f"cannot start a router from the Zenoh config {path}: {exc}") from exc
+
+
 @command("asrse3 router")
 def router_main(argv: list[str] | None = None) -> int:
     """``asrse3 router --listen tcp/0.0.0.0:7447 [--connect E ...]``: a Zenoh router in this process."""
@@ -258,6 +268,12 @@ def router_main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--connect", action="append", default=[], help="another router's endpoint")
     parser.add_argument("--no-shm", action="store_true", help="turn shared memory off")
+    parser.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="a Zenoh json5 config instead of the options above, e.g. the secure router's router.json5 "
+        "from `asrse3 certs` (docs/security.md)",
+    )
     args = parser.parse_args(argv)
     tcfg = TransportConfig(
         mode="router",
@@ -267,8 +283,9 @@ def router_main(argv: list[str] | None = None) -> int:
     )
     setup_logging()
     stop = install_stop_signals(Stop())
-    session = open_session(tcfg)
-    log.info("zenoh router %s listening on %s", session.zid(), ", ".join(tcfg.listen))
+    session = _open_router_file(args.zenoh_config) if args.zenoh_config else open_session(tcfg)
+    where = f"as configured in {args.zenoh_config}" if args.zenoh_config else ", ".join(tcfg.listen)
+    log.info("zenoh router %s listening on %s", session.zid(), where)
     while not stop.wait(0.5):
         pass
     session.close()

@@ -234,6 +234,22 @@ def router(secrets_dir):
     session.close()
 
 
+def test_open_session_in_the_secure_profile(router):
+    from common.transport import open_session
+
+    out, port = router
+    over = [
+        "transport.mode=client",
+        f"transport.connect=[tls/localhost:{port}]",
+        "transport.security.enabled=true",
+    ]
+    cfg = load_config(None, [*over, f"transport.security.dir={out}", "transport.security.user=learner"])
+    open_session(cfg.transport).close()
+    cfg.transport.security.user = "actor-9"  # no such user: its files are missing
+    with pytest.raises(SecurityError, match="actor-9.password"):
+        open_session(cfg.transport)
+
+
 def test_refused_at_open_without_valid_credentials(router, monkeypatch):
     out, port = router
     ca = str(out / "ca.pem")
