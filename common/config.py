@@ -93,7 +93,7 @@ class ModelConfig:
 
 @dataclass
 class AgentConfig:
-    algorithm: str = "sdqfd"  # loss: sdqfd | dqfd | adet | dqn | bc (docs/method.md §3)
+    algorithm: str = "sdqfd"  # loss: sdqfd | dqfd | adet | dqn | bc (docs/method.md §3) | ddpg (learner/ddpg.py)
     gamma: float = 0.9  # discount factor
     target: str = "nstep"  # "nstep": every level to r + γ max q_n(s'); "1step": the appendix's chain
     margin: float = 0.1  # l, the large-margin penalty of non-expert actions (SDQfD, DQfD)
@@ -104,6 +104,11 @@ class AgentConfig:
     adet_weight: float = 0.01  # weight of the ADET cross-entropy loss
     huber_delta: float = 1.0  # δ of the Huber TD loss
     explore_min_height: float = 0.01  # m; ε-random pixels are drawn among pixels above it (any pixel if none)
+    # "objects": greedy and ε-random actions only where the gripper is above an object (common/masks.py;
+    # the paper's Section 5.1 DQN comparison); "none": the greedy chain may choose any pixel
+    action_mask: str = "none"
+    mask_window: int = 4  # half-width (px) of the heuristic-z window that must hold an object pixel
+    ddpg_noise: float = 0.1  # σ of the Gaussian exploration noise on DDPG's tanh actions (in [-1, 1])
 
 
 @dataclass
@@ -309,7 +314,8 @@ def _validate(cfg: Config) -> None:
         "env.action_space": (cfg.env.action_space, ("xyt", "6dof")),
         "model.architecture": (cfg.model.architecture, ("asrse3", "fcn")),
         "model.size": (cfg.model.size, ("paper", "compact")),
-        "agent.algorithm": (cfg.agent.algorithm, ("sdqfd", "dqfd", "adet", "dqn", "bc")),
+        "agent.algorithm": (cfg.agent.algorithm, ("sdqfd", "dqfd", "adet", "dqn", "bc", "ddpg")),
+        "agent.action_mask": (cfg.agent.action_mask, ("none", "objects")),
         "agent.target": (cfg.agent.target, ("nstep", "1step")),
         "agent.margin_variant": (cfg.agent.margin_variant, ("paper", "reference")),
         "learner.device": (cfg.learner.device, ("auto", "cpu", "cuda")),
@@ -323,6 +329,14 @@ def _validate(cfg: Config) -> None:
             raise ConfigError(f"config key '{key}': {value!r} is not one of {', '.join(allowed)}")
     if cfg.model.architecture == "fcn" and cfg.env.action_space != "xyt":
         raise ConfigError("config key 'model.architecture': fcn supports only env.action_space=xyt")
+    if cfg.agent.algorithm == "ddpg" and (cfg.env.action_space != "xyt" or cfg.model.architecture != "asrse3"):
+        raise ConfigError(
+            "config key 'agent.algorithm': ddpg is the x-y-θ baseline with its own networks; it needs "
+            f"env.action_space=xyt and model.architecture=asrse3 (got {cfg.env.action_space}, "
+            f"{cfg.model.architecture})"
+        )
+    if cfg.agent.mask_window < 0 or cfg.agent.ddpg_noise < 0:
+        raise ConfigError("config keys 'agent.mask_window' and 'agent.ddpg_noise' must be >= 0")
     if not 0.0 <= cfg.replay.expert_fraction <= 1.0:
         raise ConfigError("config key 'replay.expert_fraction' must lie in [0, 1]")
     if cfg.model.width <= 0:

@@ -21,7 +21,8 @@ import numpy as np
 import torch
 
 from common.actions import ActionGrid, grid_from_config
-from common.config import Config
+from common.config import AgentConfig, Config
+from common.masks import action_mask, explore_pixels
 from common.schema import WireSpec
 from common.transition import Observation, TransitionBatch, in_hand_channels
 from learner.batches import batch_arrays
@@ -83,6 +84,15 @@ def evaluate_chain(
     return qs
 
 
+def mask_q(q: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """q1 values (B, N·S²) with −inf where the pixel mask (B, S, S) is clear (the same pixels in each of
+    FCN's θ maps); unchanged without a mask."""
+    if mask is None:
+        return q
+    flat = mask.reshape(q.shape[0], -1)
+    return q.masked_fill(~flat.repeat(1, q.shape[1] // flat.shape[1]), -torch.inf)
+
+
 def greedy_chain(
     nets: QNetworks,
     encoder: LevelEncoder,
@@ -91,13 +101,16 @@ def greedy_chain(
     holding: torch.Tensor,
     explore: torch.Tensor | None = None,
     random_action: torch.Tensor | None = None,
+    mask: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """argmax q1 → argmax q2 → … batched; where ``explore`` is set the level takes ``random_action``'s value
-    instead (and later levels condition on it). Returns grid indices (B, n) and each level's Q (B, N_l)."""
+    instead (and later levels condition on it); ``mask`` (B, S, S) bool sets q1 to −inf on the pixels it
+    clears (``common.masks``; every θ map of FCN). Returns grid indices (B, n) and each level's Q (B, N_l)."""
     b, s = hm.shape[0], nets.spec.heightmap_size
     n_fields = 3 if nets.spec.action_space == "xyt" else 6
     q1, e = nets.q1(hm, in_hand)
     q = select_head(q1, holding)
+    q = mask_q(q, mask)
     first = q.argmax(dim=1)
     if explore is not None:
         first = torch.where(explore, to_levels(random_action, nets)[:, 0], first)
@@ -118,14 +131,14 @@ def greedy_chain(
 
 
 def random_actions(
-    heightmap: np.ndarray, grid: ActionGrid, rng: np.random.Generator, min_height: float
+    heightmap: np.ndarray, grid: ActionGrid, rng: np.random.Generator, agent: AgentConfig
 ) -> np.ndarray:
-    """ε-exploration (as the reference): a uniformly random pixel among those higher than ``min_height`` (any
-    pixel when none is), the other fields uniform; (B, n) int64."""
+    """ε-exploration (as the reference): a uniformly random pixel among ``common.masks.explore_pixels``
+    (on an object; inside the action mask when ``agent.action_mask`` is set; any pixel when none is), the
+    other fields uniform; (B, n) int64."""
     b = heightmap.shape[0]
-    flat = heightmap.reshape(b, -1)
-    on_object = flat > min_height
-    scores = np.where(on_object | ~on_object.any(axis=1, keepdims=True), rng.random(flat.shape), -1.0)
+    allowed = explore_pixels(heightmap, agent).reshape(b, -1)
+    scores = np.where(allowed, rng.random(allowed.shape), -1.0)
     px, py = grid.unflat_pixel(scores.argmax(axis=1))
     rest = [rng.integers(0, n, size=b) for n in grid.sizes[2:]]
     return np.stack([px, py, *rest], axis=1).astype(np.int64)
@@ -179,6 +192,14 @@ class Policy:
         if g.shape != (b,):
             raise ValueError(f"{prefix}holding must have shape ({b},), got {g.shape}")
 
+    def _mask(self, hm: np.ndarray | torch.Tensor) -> torch.Tensor | None:
+        """``agent.action_mask`` of a heightmap batch as a tensor on this device (None without a mask)."""
+        if self.cfg.agent.action_mask == "none":
+            return None
+        if isinstance(hm, torch.Tensor):
+            hm = hm.float().cpu().numpy()
+        return self._tensor(action_mask(hm, self.cfg.agent))
+
     @torch.inference_mode()
     def act(
         self,
@@ -197,10 +218,18 @@ class Policy:
                 raise ValueError("act: epsilon > 0 needs an rng (numpy Generator)")
             explored = rng.random(b) < epsilon
             explore = self._tensor(explored)
-            random = self._tensor(random_actions(hm, self.grid, rng, self.cfg.agent.explore_min_height))
+            random = self._tensor(random_actions(hm, self.grid, rng, self.cfg.agent))
+        mask = self._mask(hm)
         with autocast(self.device, self.amp):
             actions, qs = greedy_chain(
-                self.nets, self.encoder, self._tensor(hm), self._tensor(ih), self._tensor(g), explore, random
+                self.nets,
+                self.encoder,
+                self._tensor(hm),
+                self._tensor(ih),
+                self._tensor(g),
+                explore,
+                random,
+                mask,
             )
         s = self.grid.size
         q_values = [q.float().cpu().numpy() for q in qs]
@@ -266,14 +295,18 @@ class Agent(Policy):
     def _targets(self, t: dict[str, torch.Tensor]) -> list[torch.Tensor]:
         gamma, n_levels = self.cfg.agent.gamma, len(self.nets.spec.levels)
         if self.cfg.agent.target == "nstep":
-            _, qs = greedy_chain(self.target, self.encoder, t["next_hm"], t["next_ih"], t["next_g"])
+            mask = self._mask(t["next_hm"])  # the max over s' ranges over the allowed actions only
+            _, qs = greedy_chain(
+                self.target, self.encoder, t["next_hm"], t["next_ih"], t["next_g"], mask=mask
+            )
             return [bootstrap(t["reward"], t["done"], qs[-1].float().amax(dim=1), gamma)] * n_levels
         inner = []
         if n_levels > 1:
             qs = evaluate_chain(self.target, self.encoder, t["hm"], t["ih"], t["g"], t["action"])
             inner = [q.float().amax(dim=1) for q in qs[1:]]
         q1_next, _ = self.target.q1(t["next_hm"], t["next_ih"])
-        q1_next_max = select_head(q1_next, t["next_g"]).float().amax(dim=1)
+        q1_next = mask_q(select_head(q1_next, t["next_g"]).float(), self._mask(t["next_hm"]))
+        q1_next_max = q1_next.amax(dim=1)
         return one_step_targets(inner, t["reward"], t["done"], q1_next_max, gamma)
 
     def update(self, batch: TransitionBatch) -> dict[str, float]:
