@@ -21,7 +21,7 @@ wire dtypes, per-row shape and value bounds. Kinds and their encoders / decoders
   the reply to a sample request; ``table`` holds ``EXPERT_TABLE`` / ``SELFPLAY_TABLE`` per row. ``retry``:
   ``encode_retry(reason, after)`` / ``decode_retry`` is the reply when the replay cannot serve yet;
   ``decode_sample_reply`` returns either.
-- ``weights``: ``encode_weights(version, step, arch, tensors, phase=)`` / ``decode_weights(data) -> Weights``
+- ``weights``: ``encode_weights(version, step, arch, tensors, phase=, run=)`` / ``decode_weights(data) -> Weights``
   with a crc32 ``checksum`` over the tensor bytes in name order; ``phase`` is the learner's phase when it
   took the snapshot (``pretrain`` / ``selfplay``): actors play self-play only with ``selfplay`` weights.
   ``bf16=True`` sends float32 tensors as bfloat16 (array dtype tag ``bf16``: half the bytes; decoded to
@@ -86,7 +86,7 @@ KEYS: dict[str, tuple[str, ...]] = {  # the top-level keys of each kind (transit
     "sample_request": ("batch_size", "phase"),
     "batch": ("phase", "n", "arrays", "meta"),
     "retry": ("reason", "after"),
-    "weights": ("version", "step", "arch", "phase", "tensors", "checksum"),
+    "weights": ("version", "step", "arch", "phase", "run", "tensors", "checksum"),
     "stats": ("role", "id", "time", "data"),
     "control": ("command", "target"),
 }
@@ -583,6 +583,10 @@ class Weights:
     tensors: dict[str, np.ndarray]
     checksum: int
     phase: str = "selfplay"  # the learner's phase at the snapshot (one of PHASES)
+    run: str = ""  # the learner's run identity "<run name>:<id>" (learner.versions); actors check it
+
+
+MAX_RUN_IDENTITY = 256
 
 
 def _packed_checksum(packed: dict[str, list[Any]]) -> int:
@@ -633,6 +637,7 @@ def encode_weights(
     compress: bool = False,
     phase: str = "selfplay",
     bf16: bool = False,
+    run: str = "",
 ) -> bytes:
     """The weights message; ``bf16`` sends float32 tensors as bfloat16 (half the bytes), for actors whose
     chain runs in bf16 autocast anyway."""
@@ -649,6 +654,7 @@ def encode_weights(
         "step": int(step),
         "arch": str(arch),
         "phase": phase,
+        "run": str(run),
         "tensors": packed,
         "checksum": _packed_checksum(packed),
     }
@@ -670,7 +676,11 @@ def decode_weights(data: bytes) -> Weights:
     phase = _get(msg, "phase", str)
     if phase not in PHASES:
         raise WireError(f"field 'phase': {phase!r} is not one of {', '.join(PHASES)}")
-    return Weights(_int(msg, "version"), _int(msg, "step"), _get(msg, "arch", str), tensors, checksum, phase)
+    run = _get(msg, "run", str)
+    if len(run) > MAX_RUN_IDENTITY:
+        raise WireError(f"field 'run': {len(run)} characters, at most {MAX_RUN_IDENTITY}")
+    version, step, arch = _int(msg, "version"), _int(msg, "step"), _get(msg, "arch", str)
+    return Weights(version, step, arch, tensors, checksum, phase, run)
 
 
 # -- stats / control --------------------------------------------------------------------------------------

@@ -70,3 +70,18 @@ def test_gate_answer_replaces_forged_weights_and_follows_a_new_run_folder():
     assert gate.answer(_w("r:new", 1), held=7) == (APPLY, True)
     assert gate.identity == "r:new" and gate.confirmed == 1
     assert gate.answer(_w("x:new", 9), held=1) == (REFUSE, False)
+
+
+def test_weights_carry_the_run_identity():
+    import numpy as np
+
+    from common.wire import WireError, decode_weights, encode_weights
+
+    tensors = {"w": np.ones((2, 3), np.float32)}
+    assert (
+        decode_weights(encode_weights(3, 30, "a", tensors, run="r:0123456789abcdef")).run
+        == "r:0123456789abcdef"
+    )
+    assert decode_weights(encode_weights(3, 30, "a", tensors)).run == ""
+    with pytest.raises(WireError, match="field 'run'"):
+        decode_weights(encode_weights(3, 30, "a", tensors, run="x" * 300))
