@@ -99,3 +99,50 @@ def test_browser_renders_streamed_recording(tmp_path):
     finally:
         server.kill()
         server.wait()
+
+
+FALLBACK = """
+import sys
+from common.config import load_config
+from common.webviewer import start_viewer
+cfg = load_config(None, [f"viz.grpc_port={sys.argv[1]}", f"viz.web_port={sys.argv[2]}"])
+viewer = start_viewer(cfg, sys.argv[3])
+print(cfg.viz.enabled, cfg.viz.connect, flush=True)
+viewer.close()
+"""
+
+
+@pytest.mark.parametrize("mode", ["auto", "desktop"])
+def test_viewer_without_a_display_serves_the_web_viewer_with_a_note(mode):
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    grpc_port, web_port = free_port(), free_port()
+    out = subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(FALLBACK), str(grpc_port), str(web_port), mode],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    notes = [line for line in out.stderr.splitlines() if line.startswith("asrse3 train:")]
+    assert notes == ["asrse3 train: no display here (DISPLAY is unset), so serving the web viewer"]
+    assert (
+        f"open http://localhost:{web_port}/?url=rerun%2Bhttp%3A%2F%2Flocalhost%3A{grpc_port}%2Fproxy"
+        in out.stderr
+    )
+    assert f"ssh -N -L {web_port}:localhost:{web_port} -L {grpc_port}:localhost:{grpc_port}" in out.stderr
+    assert out.stdout.split() == ["True", f"rerun+http://127.0.0.1:{grpc_port}/proxy"]
+
+
+def test_rerun_save_defaults_to_the_run_folder(tmp_path):
+    from common.config import load_config
+    from common.webviewer import prepare_viz
+
+    cfg = load_config(None, ["run.name=r1"])
+    assert prepare_viz(cfg, tmp_path / "recordings", None, "") is None
+    assert cfg.viz.enabled and cfg.viz.save == str(tmp_path / "recordings" / "r1.rrd")
+    cfg = load_config(None, [])
+    prepare_viz(cfg, tmp_path / "recordings", None, None)
+    assert not cfg.viz.enabled and cfg.viz.save == ""
+    cfg = load_config(None, [])
+    prepare_viz(cfg, tmp_path / "recordings", None, "elsewhere/x.rrd")
+    assert cfg.viz.save == str(Path("elsewhere/x.rrd").resolve())
