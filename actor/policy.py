@@ -32,14 +32,14 @@ class ArchitectureMismatch(Asrse3Error, ValueError):
     """A weights message (or checkpoint) was made for networks of another architecture."""
 
 
-def epsilon_at(cfg: Config, episode: int) -> float:
-    """ε of this actor's ``episode``: linear from ``actor.epsilon_start`` to ``epsilon_end`` over
-    ``actor.epsilon_episodes`` episodes of the whole run, which ``actor.count`` actors share (so this actor's
-    episode k stands for run episode k·count)."""
+def epsilon_at(cfg: Config, run_episode: int) -> float:
+    """ε of the run's self-play episode ``run_episode`` (all actors together, continued runs included:
+    ``actor.schedule.RunEpisodes``): linear from ``actor.epsilon_start`` to ``epsilon_end`` over
+    ``actor.epsilon_episodes`` episodes."""
     ac = cfg.actor
     if ac.epsilon_episodes <= 0:
         return ac.epsilon_end
-    frac = min(1.0, episode * max(ac.count, 1) / ac.epsilon_episodes)
+    frac = min(1.0, run_episode / ac.epsilon_episodes)
     return ac.epsilon_start + frac * (ac.epsilon_end - ac.epsilon_start)
 
 

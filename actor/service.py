@@ -45,6 +45,7 @@ import zenoh
 
 from actor.policy import POLICIES, ActorPolicy, ArchitectureMismatch, epsilon_at
 from actor.remote import InferenceUnavailable, RemotePolicy
+from actor.schedule import RunEpisodes
 from common.actions import grid_from_config
 from common.config import Config, ConfigError
 from common.errors import UsageError
@@ -196,6 +197,9 @@ class ActorService(Service):
                 rt.enter(WeightsClient(rt.session, rt.keys, learned, rt.stop, self.name)) if learned else None
             )
             self.remote = rt.enter(RemotePolicy(rt.session, cfg, self.name)) if remote else None
+            # ε follows the run's self-play episodes (the replay's count), so a restart continues the schedule
+            scheduled = policy == "learned" and cfg.actor.epsilon_start != cfg.actor.epsilon_end
+            self.run_episodes = rt.enter(RunEpisodes(rt.session, rt.keys, self.name)) if scheduled else None
             self.viz = rt.enter(Viz(cfg.viz, cfg.run.name, "actor", self.id, grid=self.grid))
             rt.announce()
             self.sender = rt.enter(
@@ -221,16 +225,21 @@ class ActorService(Service):
     def _choose(self, obs: Observation, episode: int) -> tuple[np.ndarray, ActResult | None, float, int]:
         """Action, Q-values (when there are any to log), ε and the policy version that chose the action."""
         if self.remote is not None:
-            eps = epsilon_at(self.cfg, episode)
+            eps = self._epsilon()
             step = self.remote.act(obs, eps, self.rng, self.stop, q_values=self.viz.wants_episode(episode))
             return step.action, step.result(), eps, step.policy_version
         if self.weights is None:
             hm = np.asarray(obs.heightmap, np.float32)[None]
             action = random_actions(hm, self.grid, self.rng, self.cfg.agent)[0]
             return action, None, 1.0, 0
-        eps = epsilon_at(self.cfg, episode)
+        eps = self._epsilon()
         result = self.weights.learned.act(obs, eps, self.rng)
         return result.actions[0], result, eps, self.version
+
+    def _epsilon(self) -> float:
+        """ε of the next step: ``actor.epsilon_*`` at the run's self-play episode count."""
+        run_episode = self.run_episodes.current() if self.run_episodes is not None else 0
+        return epsilon_at(self.cfg, run_episode)
 
     def _send(self, tr: Transition, episode: int, t: int, version: int) -> bool:
         """Hand a transition to the outbox, waiting while it is full (the replay is behind or gone) but
@@ -306,6 +315,8 @@ class ActorService(Service):
         if result is None or result is DROPPED:
             return result
         self.episodes += 1
+        if self.run_episodes is not None:
+            self.run_episodes.finished()
         self.successes += int(result.success)
         tags = {
             ActorStat.EPISODE: episode,
@@ -330,6 +341,8 @@ class ActorService(Service):
         with self:
             if self.weights is not None:
                 self.weights.update(wait=True)
+            if self.run_episodes is not None:
+                self.run_episodes.wait(self.stop)
             acting_start, episode = time.monotonic(), 0
             while not self.stop.is_set() and self._budget_left(episode):
                 if self.run_episode(episode) is None:

@@ -129,8 +129,8 @@ def test_epsilon_schedule_is_linear_over_run_episodes():
         ["actor.epsilon_start=0.5", "actor.epsilon_end=0.0", "actor.epsilon_episodes=100", "actor.count=2"],
     )
     assert epsilon_at(cfg, 0) == 0.5
-    assert epsilon_at(cfg, 25) == pytest.approx(0.25)
-    assert epsilon_at(cfg, 50) == 0.0
+    assert epsilon_at(cfg, 50) == pytest.approx(0.25)  # run episodes: actor.count does not scale them
+    assert epsilon_at(cfg, 100) == 0.0
     assert epsilon_at(cfg, 1000) == 0.0
     assert epsilon_at(load_config(None, ["actor.epsilon_episodes=0", "actor.epsilon_end=0.1"]), 3) == 0.1
 
