@@ -12,7 +12,7 @@ SEED RL's split: actors send observations, this process holds the networks and a
   equals the local one for the same weights and observation. ε stays with the actor.
 - Every reply carries the policy version that chose it and the batch size; Q-maps only when asked.
   A malformed request gets an ``error`` reply (``bad_request``) and costs no other request its answer;
-  before the first weights every request gets ``no_weights`` (actors wait and ask again).
+  before the first ``selfplay``-phase weights every request gets ``no_weights`` (actors wait and ask again).
 - Weights come like an actor's: the newest broadcast on ``weights`` (RingChannel(1)), ``weights/latest``
   until the first arrives. A background thread receives and decodes them; the serving loop swaps them in
   between two batches, never during a forward pass.
@@ -45,7 +45,7 @@ from common.act_wire import (
 )
 from common.config import Config
 from common.keys import Keys, check_chunk
-from common.transport import DataPublisher, LatestSubscriber, QueueSubscriber, declare_alive, query_once
+from common.transport import DataPublisher, LatestSubscriber, QueueSubscriber, declare_alive, query_answer
 from common.wire import Weights, WireError, WireSpec, decode_control, decode_weights, encode_stats
 from learner.agent import Policy
 
@@ -151,10 +151,16 @@ class BatchedPolicy:
         self.policy.nets.eval().requires_grad_(False)
         self.version = 0
         self.step = 0
+        self.phase = ""  # the learner's phase of the weights held ("pretrain" / "selfplay"; "" before any)
 
     @property
     def arch(self) -> str:
         return self.policy.arch
+
+    @property
+    def ready(self) -> bool:
+        """Self-play weights are held: actors may act with them (pretraining snapshots are not served)."""
+        return self.version > 0 and self.phase == "selfplay"
 
     def apply(self, weights: Weights) -> bool:
         """Load decoded weights when they are newer; ``ArchitectureMismatch`` for foreign ones."""
@@ -170,7 +176,7 @@ class BatchedPolicy:
             self.policy.load_weights(tensors)
         except ValueError as exc:
             raise ArchitectureMismatch(str(exc)) from exc
-        self.version, self.step = weights.version, weights.step
+        self.version, self.step, self.phase = weights.version, weights.step, weights.phase
         return True
 
     def act(self, requests: list[ActRequest]) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -209,7 +215,7 @@ class WeightsFeed:
         while not self._stop.is_set():
             data = self.sub.take()
             if data is None and not self.have_weights.is_set():
-                data = query_once(self.session, self.keys.weights_latest, None, WEIGHTS_QUERY_TIMEOUT)
+                data = query_answer(self.session, self.keys.weights_latest, None, WEIGHTS_QUERY_TIMEOUT)
             if data is not None:
                 self._decode(data)
             self._stop.wait(0.05)
@@ -250,10 +256,11 @@ class InferenceServer:
                 self._reply(item.query, encode_error(request_id_of(data), "bad_request", str(exc)))
         if not good:
             return
-        if self.policy.version == 0:
+        if not self.policy.ready:
             self.counters.no_weights += len(good)
+            why = "no self-play weights yet (the learner is pretraining or not up); ask again"
             for item, req in good:
-                self._reply(item.query, encode_error(req.request, "no_weights", "no weights yet; ask again"))
+                self._reply(item.query, encode_error(req.request, "no_weights", why))
             return
         actions, qs = self.policy.act([req for _, req in good])
         version, size, done = self.policy.version, len(good), []

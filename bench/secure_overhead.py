@@ -203,13 +203,15 @@ def measure(tmp: Path, name: str, profile: dict, args: argparse.Namespace) -> di
     procs = [_start([sys.executable, "-m", "common.cli", *profile["router"]], tmp / f"{name}-router.log")]
     time.sleep(1.5)
     procs.append(_start(_replay_cmd(tmp, name, profile), tmp / f"{name}-replay.log"))
-    session = open_session(_transport(profile, "learner"))
+    operator = open_session(_transport(profile, "operator"))  # reads the replay's stats
+    learner = open_session(_transport(profile, "learner"))  # publishes weights
     try:
-        _inserted(session, timeout=60)
-        rate = _ingest(profile, session, args.publishers, args.seconds)
-        lat = np.asarray(_broadcast(profile, session, args.repeats))
+        _inserted(operator, timeout=60)
+        rate = _ingest(profile, operator, args.publishers, args.seconds)
+        lat = np.asarray(_broadcast(profile, learner, args.repeats))
     finally:
-        session.close()
+        learner.close()
+        operator.close()
         for p in reversed(procs):
             p.terminate()
             p.wait(timeout=30)

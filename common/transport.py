@@ -236,6 +236,16 @@ def query_once(session: zenoh.Session, key: str, payload: bytes | None, timeout:
     return None
 
 
+def query_answer(session: zenoh.Session, key: str, payload: bytes | None, timeout: float) -> bytes | None:
+    """The payload of the first ok reply, or None: no reply in time, or only error replies (zenoh itself
+    answers a query that timed out with the error payload ``b"Timeout"``, which is no answer)."""
+    for reply in session.get(key, payload=payload, timeout=timeout):
+        if reply.ok is not None:
+            return reply.ok.payload.to_bytes()
+        log.debug("query %s: error reply %r", key, reply.err.payload.to_bytes()[:200])
+    return None
+
+
 def request_batch(
     session: zenoh.Session, keys: Keys, spec: WireSpec, batch_size: int, phase: str, timeout: float = 5.0
 ) -> BatchMessage | Retry | None:

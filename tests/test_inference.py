@@ -76,6 +76,19 @@ def test_batched_chain_returns_exactly_the_local_actions(space, precision):
     assert len({tuple(a) for a in actions}) > 1  # the observations really differ
 
 
+def test_pretraining_weights_are_held_but_not_served():
+    from common.wire import decode_weights
+
+    cfg = tiny_config("inference.device=cpu")
+    torch.manual_seed(0)
+    agent = Agent(cfg)
+    server = BatchedPolicy(cfg)
+    assert server.apply(decode_weights(encode_weights(1, 0, agent.arch, agent.weights(), phase="pretrain")))
+    assert server.version == 1 and not server.ready  # actors act only with self-play weights
+    assert server.apply(decode_weights(encode_weights(2, 5, agent.arch, agent.weights(), phase="selfplay")))
+    assert server.ready and server.phase == "selfplay"
+
+
 def test_bf16_broadcast_halves_the_message_and_keeps_local_equal_to_remote():
     """The learner sends bf16 weights when actors run in bf16 autocast: half the bytes, decoded exactly to the
     values torch's bf16 conversion gives, and the local and the batched chain act identically on them."""
@@ -406,7 +419,7 @@ def test_train_with_remote_actors_survives_a_killed_inference_server(tmp_path, e
     run_dir = tmp_path / "run"
     cmd = cli_command(
         "train", "--config", str(ROOT / "deploy/configs/default.yaml"), "--expert", str(expert_file),
-        "--actors", "2", "--minutes", "1.5", "--run-dir", str(run_dir), "--json",
+        "--actors", "2", "--minutes", "10", "--run-dir", str(run_dir), "--json",
         "--set", "run.name=ci-remote", "--set", "model.width=0.125", "--set", "learner.pretrain_steps=6",
         "--set", "learner.weights_every=2", "--set", "learner.target_update=4", "--set", "learner.batch_size=8",
         "--set", "replay.min_size=8", "--set", "actor.inference=remote", "--set", "inference.servers=1",
@@ -414,45 +427,59 @@ def test_train_with_remote_actors_survives_a_killed_inference_server(tmp_path, e
     )  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and not _remote_episodes(run_dir):
-            time.sleep(1.0)
-        assert _remote_episodes(run_dir), "no remote-actor episode finished"
+        before = _wait_remote_episode(run_dir, above=0)
         pids = _inference_pids(run_dir)
         assert pids, "no inference server process found"
         for pid in pids:
             os.kill(pid, signal.SIGKILL)
-        out, err = proc.communicate(timeout=300)
+        _wait_remote_episode(run_dir, above=before)  # served by the restarted server, newer weights
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=180)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, err[-3000:]
     summary = json.loads(out.strip().splitlines()[-1])
-    assert summary["restarts"]["inference-0"] >= 1 and summary["restarts"]["actor-0"] == 0
-    assert summary["restarts"]["actor-1"] == 0
+    assert summary["restarts"]["inference-0"] >= 1
+    assert summary["restarts"]["actor-0"] == summary["restarts"]["actor-1"] == 0
     full = json.loads(RunDir(run_dir).summary.read_text())
     versions = [c["policy_version"] for c in full["curve"]]
-    assert max(versions) > min(versions) >= 0 and max(versions) > 1, "episodes never used newer weights"
+    assert max(versions) > min(versions) >= 0, "episodes never used newer weights"
     server = json.loads((run_dir / "inference-0.json").read_text())  # the restarted server, at the end
-    assert server["requests"] > 0 and server["policy_version"] > 1
+    assert server["requests"] > 0 and server["policy_version"] > before
     actors = [json.loads(p.read_text()) for p in sorted(RunDir(run_dir).root.rglob("actor-*.json"))]
     assert actors and all(a["bad_weights"] == 0 and a["episodes"] > 0 for a in actors)
     assert "Traceback" not in RunDir(run_dir).log("actor-0").read_text()
 
 
-def _remote_episodes(run_dir) -> bool:  # noqa: ANN001
-    """True once ``asrse3 status`` hears an episode with a learned version and the inference server alive."""
+def _wait_remote_episode(run_dir, above: int, timeout: float = 300.0) -> int:  # noqa: ANN001
+    """Wait until ``asrse3 status`` hears an episode played with weights newer than ``above`` while the
+    inference server is alive; that version."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        version = _remote_episode_version(run_dir)
+        if version > above:
+            return version
+        time.sleep(1.0)
+    raise AssertionError(
+        f"no remote-actor episode with weights newer than version {above} in {timeout:.0f} s"
+    )
+
+
+def _remote_episode_version(run_dir) -> int:  # noqa: ANN001
+    """The newest policy version of the episodes ``asrse3 status`` hears (0: none, or no server alive)."""
     from common.rundir import RunDir
 
     if not RunDir(run_dir).config.is_file():
-        return False
+        return 0
     status = subprocess.run(
         cli_command("status", "--run-dir", str(run_dir), "--seconds", "3", "--json"),
         cwd=ROOT, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     if status.returncode != 0 or not status.stdout.strip():
-        return False
+        return 0
     picture = json.loads(status.stdout)
-    versions = [e.get("policy_version", 0) for e in picture.get("episodes", [])]
-    return "inference/0" in picture.get("alive", []) and any(v > 0 for v in versions)
+    if "inference/0" not in picture.get("alive", []):
+        return 0
+    return max([int(e.get("policy_version", 0)) for e in picture.get("episodes", [])], default=0)
