@@ -7,7 +7,7 @@ makes the prefetch thread wait, so the learner slows instead of oversampling), `
 - every ``learner.weights_every`` steps (the target update happens at the same steps with the default
   config) snapshot the online weights and hand them to the weights thread, which encodes the wire
   ``weights`` message (version, step, arch, tensors, checksum), publishes it on ``weights`` and keeps it to
-  answer ``weights/latest``; versions start at the checkpoint's + 1 and only ever grow;
+  answer ``weights/latest``; versions only ever grow, across restarts too (``learner.versions``);
 - every ``learner.checkpoint_seconds`` write ``<run dir>/learner.ckpt`` atomically (and at the end);
 - every ``STATS_SECONDS`` publish ``stats/learner/0``: loss terms, TD error, steps/s, samples/s, policy lag
   (newest published version − the policy version of the self-play rows in the batch), replay retries;
@@ -45,6 +45,7 @@ from learner.agent import Agent
 from learner.batches import Prefetcher, ReplayBatches
 from learner.checkpoint import load_checkpoint, restore_rng, save_checkpoint
 from learner.training import Trainer, configure_torch
+from learner.versions import VersionCounter, run_identity
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +59,7 @@ class WeightsServer:
         self, session: zenoh.Session, keys: Keys, arch: str, compress: bool, bf16: bool = False
     ) -> None:
         self.arch, self.compress, self.bf16 = arch, compress, bf16  # bf16: half-size tensors (wire.pack_bf16)
+        self.run = ""  # the learner's run identity the messages carry (set by the service)
         self._pub = DataPublisher(session, keys.weights, block=True)
         self._queryable = QueueQueryable(session, keys.weights_latest)
         self._pending: tuple[int, int, dict[str, np.ndarray]] | None = None
@@ -82,7 +84,9 @@ class WeightsServer:
         if pending is None:
             return
         version, step, tensors = pending
-        data = encode_weights(version, step, self.arch, tensors, compress=self.compress, bf16=self.bf16)
+        data = encode_weights(
+            version, step, self.arch, tensors, compress=self.compress, bf16=self.bf16, run=self.run
+        )
         self._pub.put(data)
         self.latest, self.latest_version = data, version
         self.published += 1
@@ -135,6 +139,9 @@ class LearnerService(Service):
         self.trainer = Trainer(self.agent, self.checkpoint, lc.checkpoint_seconds)
         if resume:
             self._resume(resume)
+        # versions continue above every version this run folder ever published (learner.versions)
+        self.versions = VersionCounter(self.run_dir.root, floor=self.version)
+        self.version = self.versions.value
         self.policy_lag = 0.0
         self.runtime = RoleRuntime(cfg, "learner", 0, stop=stop, session=session)
         rt = self.runtime
@@ -148,6 +155,7 @@ class LearnerService(Service):
             self.weights = rt.enter(
                 WeightsServer(rt.session, rt.keys, self.agent.arch, cfg.transport.zstd, bf16)
             )
+            self.weights.run = run_identity(self.run_dir.root, cfg.run.name)
             rt.announce()
         self.stats_timer = Periodic(STATS_SECONDS)
         self.weights_timer = Periodic(lc.weights_every, clock=lambda: self.agent.step)
@@ -180,7 +188,7 @@ class LearnerService(Service):
         return save_checkpoint(self.checkpoint_path, self.cfg, self.agent.state_dict(), self._counters())
 
     def _publish_weights(self) -> None:
-        self.version += 1
+        self.version = self.versions.next()  # persisted first: never reused, even after a crash
         self.weights.submit(self.version, self.agent.step, self.agent.weights())
 
     def _track(self, reply: BatchMessage) -> None:
