@@ -85,3 +85,36 @@ def test_weights_carry_the_run_identity():
     assert decode_weights(encode_weights(3, 30, "a", tensors)).run == ""
     with pytest.raises(WireError, match="field 'run'"):
         decode_weights(encode_weights(3, 30, "a", tensors, run="x" * 300))
+
+
+def test_a_restarted_learner_never_reuses_a_version(tmp_path):
+    """Crash after publishing past the last checkpoint: the restart continues above the newest version,
+    with the same run identity; the weights it serves carry both."""
+    import time
+
+    from conftest import tiny_config
+
+    from common.transport import query_once
+    from common.wire import decode_weights
+    from learner.service import LearnerService
+
+    cfg = tiny_config("run.name=vers", "learner.threads=1")
+    run_dir = tmp_path / "run"
+    with LearnerService(cfg, run_dir) as first:
+        first._publish_weights()
+        ckpt = first.checkpoint()  # taken at version 1
+        first._publish_weights()
+        first._publish_weights()
+        assert first.version == 3
+        identity = first.weights.run
+    assert identity.startswith("vers:")  # closed without a final checkpoint: a crash after version 3
+    with LearnerService(cfg, run_dir, resume=ckpt) as again:
+        assert again.version == 3
+        again._publish_weights()
+        deadline = time.monotonic() + 30
+        while again.weights.latest_version != 4 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        served = decode_weights(
+            query_once(again.runtime.session, again.runtime.keys.weights_latest, None, 10.0)
+        )
+    assert (served.version, served.run) == (4, identity)
