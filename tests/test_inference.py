@@ -348,6 +348,29 @@ def test_a_hung_server_is_retried_then_the_request_fails(hub, port):
         hung.undeclare()
 
 
+def test_a_remote_actor_drops_the_episode_when_no_server_answers(hub, port):
+    """The actor service in remote mode: with a server alive but never answering, each episode is dropped at
+    its first step — nothing is sent for it, no action is guessed — and the actor goes on to the next."""
+    from actor.service import ActorService
+
+    cfg = _cfg(
+        port, "actor.inference=remote", "actor.episodes=2", "inference.timeout_s=0.3", "inference.retries=1"
+    )
+    hung = hub.session.declare_queryable(f"asrse3/{cfg.run.name}/act/hung", lambda q: None)
+    token = hub.session.liveliness().declare_token(f"asrse3/{cfg.run.name}/alive/inference/hung")
+    session = open_session(cfg.transport)
+    try:
+        service = ActorService(cfg, 4, session=session, flush_seconds=1.0)
+        assert service.weights is None and service.remote is not None  # no networks, no weights
+        summary = service.run()
+    finally:
+        session.close()
+        token.undeclare()
+        hung.undeclare()
+    assert summary["dropped"] == 2 and summary["episodes"] == 0 and summary["steps"] == 0
+    assert summary["unacked"] == 0
+
+
 @pytest.mark.slow
 def test_remote_policy_fails_over_when_its_server_is_killed(hub, port):
     """Two ``asrse3 inference`` processes; the one a remote policy uses is SIGKILLed mid-run: the policy
