@@ -23,7 +23,7 @@ from common.config import Config
 from common.errors import Asrse3Error
 from common.transition import Observation
 from common.wire import Weights, decode_weights
-from learner.agent import ActResult, Policy
+from learner.agent import ActResult, make_policy
 
 POLICIES = ("learned", "random", "expert")
 
@@ -54,10 +54,11 @@ class ActorPolicy:
         if threads is not None:
             torch.set_num_threads(threads)
         self.cfg = cfg
-        self.chain = Policy(cfg, device="cpu")
+        self.chain = make_policy(cfg, device="cpu")
         self.chain.nets.eval().requires_grad_(False)
         self.version = 0
         self.step = 0
+        self.phase = ""  # the learner's phase of the weights held ("pretrain" / "selfplay"; "" before any)
 
     @property
     def arch(self) -> str:
@@ -79,9 +80,10 @@ class ActorPolicy:
         """
         return self.apply_weights(decode_weights(data))
 
-    def apply_weights(self, weights: Weights) -> bool:
+    def apply_weights(self, weights: Weights, force: bool = False) -> bool:
         """Apply decoded weights; a version not above the current one is skipped (a late ``weights/latest``
-        reply must not roll back weights that arrived by broadcast in the meantime)."""
+        reply must not roll back weights that arrived by broadcast in the meantime) unless ``force``: the
+        learner's own answer replaces weights that were not its (``actor.weights_gate``)."""
         if weights.arch != self.arch:
             raise ArchitectureMismatch(
                 f"weights (version {weights.version}) are for architecture {weights.arch!r}, but this actor's "
@@ -89,9 +91,10 @@ class ActorPolicy:
                 f"width {self.cfg.model.width}, action space {self.cfg.env.action_space}): the learner and "
                 "the actor must run with the same model and env config"
             )
-        if weights.version <= self.version:
+        if weights.version <= self.version and not force:
             return False
         self.load_state(weights.tensors, weights.version, weights.step)
+        self.phase = weights.phase
         return True
 
     def load_state(

@@ -6,9 +6,10 @@
 In the actor, *policy* means how actions are chosen, one of ``POLICIES``:
 
 - ``learned``: the greedy chain (ε-greedy) of ``actor.policy.ActorPolicy`` on the newest weights. The
-  ``WeightsClient`` waits for weights (asks ``weights/latest`` until the learner answers) before the first
-  step, then takes the newest broadcast on ``weights`` between env steps: the subscription is a RingChannel(1),
-  so the zenoh callback never blocks and stale versions are simply overwritten. ε follows
+  ``WeightsClient`` waits for ``selfplay``-phase weights (asks ``weights/latest`` until the learner answers;
+  while the learner is still pretraining it logs that and publishes ``waiting: pretrain`` stats) before the
+  first step, then takes the newest broadcast on ``weights`` between env steps: the subscription is a
+  RingChannel(1), so the zenoh callback never blocks and stale versions are simply overwritten. ε follows
   ``actor.policy.epsilon_at``.
   With ``actor.inference: remote`` the actor holds no networks and no weights: ``actor.remote.RemotePolicy``
   asks an inference server for each greedy action (ε stays here); when no server answers after the
@@ -17,7 +18,10 @@ In the actor, *policy* means how actions are chosen, one of ``POLICIES``:
 - ``expert``: deconstruction episodes, whose reversal is sent (``expert`` = true).
 
 Every transition goes through ``common.outbox.TransitionSender`` (sequence numbers, resend until the replay
-acks on ``acks/<actor>``) tagged with policy version, actor id, incarnation, episode and step t.
+acks on ``acks/<actor>``) tagged with policy version, actor id, incarnation, episode and step t; the last one
+of a self-play episode carries its ``EpisodeOutcome``, from which the replay writes the durable episode
+record. With ``replay.limit_actors`` a self-play actor takes no env step while the replay's ``flow`` says
+hold (``common.flow.FlowGate``; its outbox keeps resending meanwhile, so nothing is lost).
 ``step_left`` of a self-play transition is the episode budget left after it (cap − steps taken). After each
 episode an ``EpisodeResult`` goes out on ``stats/actor/<id>`` (``common.statkeys.ActorStat``): success,
 length, task, reward, invalid_reason (``"step cap"`` when the budget ran out), policy_version, epsilon and
@@ -36,6 +40,7 @@ import dataclasses
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -46,9 +51,11 @@ import zenoh
 from actor.policy import POLICIES, ActorPolicy, ArchitectureMismatch, epsilon_at
 from actor.remote import InferenceUnavailable, RemotePolicy
 from actor.schedule import RunEpisodes
+from actor.weights_gate import APPLY, CONFIRM, CONFIRM_SECONDS, REFUSE, WeightsGate
 from common.actions import grid_from_config
 from common.config import Config, ConfigError
 from common.errors import UsageError
+from common.flow import FlowGate
 from common.keys import Keys
 from common.outbox import TransitionSender
 from common.rundir import RunDir
@@ -57,7 +64,7 @@ from common.statkeys import ActorStat
 from common.transition import Observation, Transition
 from common.transport import LatestSubscriber, query_once
 from common.viz import Viz
-from common.wire import WireError
+from common.wire import EpisodeOutcome, WireError
 from learner.agent import ActResult, random_actions
 
 if TYPE_CHECKING:
@@ -116,40 +123,87 @@ class WeightsClient:
     ) -> None:
         self.session, self.keys, self.learned, self.stop, self.name = session, keys, learned, stop, name
         self.refused = 0
+        self.gate = WeightsGate(keys.run)  # only this run's weights, never far ahead (actor.weights_gate)
+        self._next_confirm = 0.0
         self._sub = LatestSubscriber(session, keys.weights)
 
-    def _apply(self, data: bytes) -> bool:
+    def _apply(self, data: bytes, answer: bool = False) -> bool:
+        """Apply a weights message the gate lets through; ``answer``: the learner's ``weights/latest`` reply."""
         try:
-            applied = self.learned.apply(data)
+            verdict, force, weights = self.gate.check(data, self.learned.version, answer)
+            if verdict == CONFIRM:
+                return self._confirm()
+            applied = verdict == APPLY and self.learned.apply_weights(weights, force=force)
         except (WireError, ArchitectureMismatch) as exc:
             self.refused += 1
             log.error("actor %s: refused a weights message: %s", self.name, exc)
             return False
+        if verdict == REFUSE:
+            self.refused += 1
+            log.warning(
+                "actor %s: refused weights of run %r (this run: %r)", self.name, weights.run, self.keys.run
+            )
         if applied:
             log.debug(
                 "actor %s: weights v%d (learner step %d)", self.name, self.learned.version, self.learned.step
             )
         return applied
 
-    def update(self, wait: bool = False) -> bool:
-        """Apply the newest broadcast if one came; True when the weights changed."""
+    def _confirm(self) -> bool:
+        """A broadcast far ahead or from another run identity: apply the learner's own ``weights/latest``
+        answer instead (at most one query per ``CONFIRM_SECONDS``)."""
+        now = time.monotonic()
+        if now < self._next_confirm:
+            return False
+        self._next_confirm = now + CONFIRM_SECONDS
+        data = query_once(self.session, self.keys.weights_latest, None, WEIGHTS_QUERY_TIMEOUT)
+        return data is not None and self._apply(data, answer=True)
+
+    def update(self, wait: bool = False, report: Callable[[dict[str, Any]], None] | None = None) -> bool:
+        """Apply the newest broadcast if one came; True when the weights changed. ``wait``: first wait for
+        self-play weights, calling ``report`` with the waiting stats every ``WAIT_LOG_SECONDS``."""
         if wait:
-            self._wait()
+            self._wait(report)
         data = self._sub.take()
         return data is not None and self._apply(data)
 
-    def _wait(self) -> None:
-        start = last_log = time.monotonic()
-        while not self.learned.has_weights and not self.stop.is_set():
+    @property
+    def ready(self) -> bool:
+        """Weights of the learner's self-play phase are held: self-play may start."""
+        return self.learned.has_weights and self.learned.phase == "selfplay"
+
+    def _wait(self, report: Callable[[dict[str, Any]], None] | None) -> None:
+        start, last_log = time.monotonic(), -float("inf")
+        while not self.ready and not self.stop.is_set():
             data = self._sub.take() or query_once(
                 self.session, self.keys.weights_latest, None, WEIGHTS_QUERY_TIMEOUT
             )
-            if data is not None and self._apply(data) and self.learned.has_weights:
+            if data is not None and self._apply(data) and self.ready:
                 return
-            self.stop.wait(0.2)
             if time.monotonic() - last_log >= WAIT_LOG_SECONDS:
                 last_log = time.monotonic()
-                log.info("actor %s: waiting for weights for %.0f s", self.name, last_log - start)
+                self._log_wait(last_log - start, report)
+            self.stop.wait(0.2)
+
+    def _log_wait(self, waited: float, report: Callable[[dict[str, Any]], None] | None) -> None:
+        learned = self.learned
+        if learned.has_weights:
+            log.info(
+                "actor %s: the learner is pretraining (step %d); self-play starts with its first self-play "
+                "weights (waited %.0f s)",
+                self.name,
+                learned.step,
+                waited,
+            )
+        else:
+            log.info("actor %s: waiting for weights for %.0f s", self.name, waited)
+        if report is not None:
+            report(
+                {
+                    ActorStat.WAITING: "pretrain" if learned.has_weights else "weights",
+                    ActorStat.LEARNER_STEP: learned.step,
+                }
+            )
 
     @property
     def version(self) -> int:
@@ -201,6 +255,8 @@ class ActorService(Service):
             scheduled = policy == "learned" and cfg.actor.epsilon_start != cfg.actor.epsilon_end
             self.run_episodes = rt.enter(RunEpisodes(rt.session, rt.keys, self.name)) if scheduled else None
             self.viz = rt.enter(Viz(cfg.viz, cfg.run.name, "actor", self.id, grid=self.grid))
+            held_back = policy != "expert" and cfg.replay.limit_actors  # expert data is never rate limited
+            self.gate = rt.enter(FlowGate(rt.session, rt.keys, self.name)) if held_back else None
             rt.announce()
             self.sender = rt.enter(
                 TransitionSender(
@@ -241,12 +297,21 @@ class ActorService(Service):
         run_episode = self.run_episodes.current() if self.run_episodes is not None else 0
         return epsilon_at(self.cfg, run_episode)
 
-    def _send(self, tr: Transition, episode: int, t: int, version: int) -> bool:
+    def _send(
+        self, tr: Transition, episode: int, t: int, version: int, outcome: EpisodeOutcome | None = None
+    ) -> bool:
         """Hand a transition to the outbox, waiting while it is full (the replay is behind or gone) but
         not past a stop; False when the stop came first and the transition was not sent."""
         while True:
             try:
-                self.sender.send(tr, episode=episode, t=t, policy_version=version, timeout=SEND_POLL_SECONDS)
+                self.sender.send(
+                    tr,
+                    episode=episode,
+                    t=t,
+                    policy_version=version,
+                    timeout=SEND_POLL_SECONDS,
+                    outcome=outcome,
+                )
                 return True
             except TimeoutError:
                 if self.stop.is_set():
@@ -260,7 +325,7 @@ class ActorService(Service):
     def _log_frame(
         self, obs: Observation, action: np.ndarray, result: ActResult | None, episode: int
     ) -> None:
-        if result is None or not self.viz.wants_episode(episode):
+        if result is None or not result.q_values or not self.viz.wants_episode(episode):
             return
         self.viz.log_step(obs.heightmap, obs.in_hand, [q[0] for q in result.q_values], action)
 
@@ -271,6 +336,8 @@ class ActorService(Service):
         done, t, reward, info, eps, version = False, 0, 0.0, {}, 0.0, 0
         while not done:
             control.wait_while_paused()
+            if self.gate is not None:
+                self.gate.wait(self.stop)  # the replay's rate limiter: no env step until it says go
             if self.stop.is_set():
                 return None
             if self.weights is not None:
@@ -285,13 +352,20 @@ class ActorService(Service):
                 return DROPPED
             next_obs, reward, done, info = env.step(action)
             tr = Transition(obs, action, reward, done, next_obs, env.max_steps - env.steps, False)
-            if not self._send(tr, episode, t, version):
+            if not self._send(tr, episode, t, version, self._outcome(info) if done else None):
                 return None
             self._log_frame(obs, action, result, episode)
             self.steps += 1
             obs, t = next_obs, t + 1
         invalid = info.get("invalid_reason") or (None if info.get("success") else STEP_CAP)
         return EpisodeResult(bool(info.get("success")), t, float(reward), invalid, version, eps)
+
+    def _outcome(self, info: dict[str, Any]) -> EpisodeOutcome:
+        """What the episode's durable record says about its end (``info`` of its last env step)."""
+        success = bool(info.get("success"))
+        reason = "" if success else str(info.get("invalid_reason") or STEP_CAP)
+        step = self.weights.learned.step if self.weights is not None else 0
+        return EpisodeOutcome(success, reason, step)
 
     def _expert_episode(self, episode: int) -> EpisodeResult | None:
         """One deconstruction episode; its reversal is sent when it is valid (§6 of docs/environment.md).
@@ -325,6 +399,7 @@ class ActorService(Service):
             ActorStat.POLICY: self.policy,
             ActorStat.STEPS_PER_S: (self.steps - steps0) / max(time.monotonic() - t0, 1e-9),
             ActorStat.UNACKED: self.sender.unacked,
+            ActorStat.HELD_S: self.gate.held_s if self.gate is not None else 0.0,
         }
         self.runtime.publish_stats(result.stats(**tags))
         self.viz.log_episode(result.success, result.length)
@@ -340,7 +415,7 @@ class ActorService(Service):
         start = time.monotonic()
         with self:
             if self.weights is not None:
-                self.weights.update(wait=True)
+                self.weights.update(wait=True, report=self.runtime.publish_stats)
             if self.run_episodes is not None:
                 self.run_episodes.wait(self.stop)
             acting_start, episode = time.monotonic(), 0
@@ -379,4 +454,5 @@ class ActorService(Service):
             "flushed": flushed,
             "unacked": unacked,
             "resent": self.sender.outbox.resent,
+            "held_s": self.gate.held_s if self.gate is not None else 0.0,
         }

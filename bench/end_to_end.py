@@ -83,11 +83,11 @@ def plot(result: dict, path: Path) -> list[tuple[float, int, float]]:
 
     curve = result["curve"]
     xs = [c["wall_s"] / 60 for c in curve]
-    ys = [c["success_rate_window"] for c in curve]
+    ys = [c["success_rate"] for c in curve]
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.plot(xs, ys)
     ax.set_xlabel("wall time [min]")
-    ax.set_ylabel("success rate (last 100 episodes)")
+    ax.set_ylabel("success rate (last run.success_window episodes)")
     ax.set_ylim(0, 1.05)
     ax.set_title(f"asrse3 train, 2s, {result['actors']} actors, CPU ({platform.node()})")
     ax.grid(alpha=0.3)
@@ -96,12 +96,10 @@ def plot(result: dict, path: Path) -> list[tuple[float, int, float]]:
     rows, minute = [], 1
     for c in curve:
         if c["wall_s"] >= minute * 60:
-            rows.append((minute, c["episodes"], c["success_rate_window"]))
+            rows.append((minute, c["episodes"], c["success_rate"]))
             minute += 1
     if curve:
-        rows.append(
-            (round(curve[-1]["wall_s"] / 60, 1), curve[-1]["episodes"], curve[-1]["success_rate_window"])
-        )
+        rows.append((round(curve[-1]["wall_s"] / 60, 1), curve[-1]["episodes"], curve[-1]["success_rate"]))
     return rows
 
 
@@ -125,7 +123,7 @@ def main() -> None:
               f"{r['learner_steps_per_s']:>15.3f} {r['learner_samples_per_s']:>9.1f} {r['weight_version']:>7} "
               f"{r['policy_lag']:>5.1f} {r['success_rate']:>7.3f} {r['success_rate_last_100']:>7.3f}")  # fmt: skip
     rows = plot(results[-1], OUT / "end_to_end_curve.png")
-    print("\nsuccess over wall time (largest run)\n  minute  episodes  success(last 100)")
+    print("\nsuccess over wall time (largest run)\n  minute  episodes  success(moving avg)")
     for minute, eps, rate in rows:
         print(f"  {minute:>6}  {eps:>8}  {rate:>17.3f}")
     write_json("end_to_end.json", {"results": results, "table": rows}, info)

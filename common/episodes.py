@@ -8,7 +8,8 @@ file is skipped, so replays of the same episode (resends, a crash between write 
 count twice. A torn last line (a crash mid-write) is cut when the file is opened.
 
     log = EpisodeLog(path)                 # reads the keys already there, cuts a torn tail
-    log.append([record, ...]); log.sync()  # before the replay acknowledges the episode's last transition
+    log.append([record, ...]); log.flush()  # when the replay stores the episode's last transition
+    log.sync()                               # before it acknowledges that transition
     rows = read_episodes(path)             # columns as numpy arrays, in file order
     curve = success_curve(rows, window=1000)
 """
@@ -76,8 +77,10 @@ class EpisodeLog:
         new = not self.path.is_file() or self.path.stat().st_size == 0
         self._file = open(self.path, "a", newline="")  # noqa: SIM115 - held open for the log's lifetime
         self._writer = csv.writer(self._file)
+        self._dirty = False
         if new:
             self._writer.writerow(FIELDS)
+            self._dirty = True
             self.sync()
 
     def _cut_torn_tail(self) -> None:
@@ -98,11 +101,19 @@ class EpisodeLog:
             self._writer.writerow(_row(rec))
             self.keys.add(rec.key)
             written += 1
+        self._dirty |= written > 0
         return written
 
-    def sync(self) -> None:
+    def flush(self) -> None:
+        """Hand the rows written so far to the OS (they survive a crash of this process)."""
         self._file.flush()
-        os.fsync(self._file.fileno())
+
+    def sync(self) -> None:
+        """Make the rows durable (fsync), if any were written since the last sync."""
+        if self._dirty:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._dirty = False
 
     def close(self) -> None:
         self.sync()
@@ -164,19 +175,20 @@ def success_curve(
     episodes, against episodes.
 
     At most ``points`` evenly spaced points (the last episode always included), each ``{"episodes": n,
-    "success_rate": mean over episodes max(0, n − window) .. n, "policy_version", "learner_step"}`` (the
-    last two of episode n)."""
+    "success_rate": mean over episodes max(0, n − window) .. n, "policy_version", "learner_step", "wall_s"}``
+    (the last three of episode n; ``wall_s`` counts from the first record)."""
     avg = moving_average(rows["success"], window)
     if len(avg) == 0:
         return []
     at = np.unique(np.linspace(1, len(avg), num=min(points, len(avg))).round().astype(np.int64))
-    version, step = rows["policy_version"], rows["learner_step"]
+    version, step, wall = rows["policy_version"], rows["learner_step"], rows["time"] - rows["time"][0]
     return [
         {
             "episodes": int(n),
             "success_rate": round(float(avg[n - 1]), 4),
             "policy_version": int(version[n - 1]),
             "learner_step": int(step[n - 1]),
+            "wall_s": round(float(wall[n - 1]), 2),
         }
         for n in at
     ]

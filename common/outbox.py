@@ -29,7 +29,7 @@ from common.errors import UsageError
 from common.keys import Keys
 from common.transition import Transition
 from common.transport import DataPublisher, Faults
-from common.wire import WireError, decode_ack, encode_transition
+from common.wire import EpisodeOutcome, WireError, decode_ack, encode_transition
 
 
 class Outbox:
@@ -151,11 +151,20 @@ class TransitionSender:
                 self._pub.put(payload)
 
     def send(
-        self, tr: Transition, *, episode: int, t: int, policy_version: int = 0, timeout: float | None = None
+        self,
+        tr: Transition,
+        *,
+        episode: int,
+        t: int,
+        policy_version: int = 0,
+        timeout: float | None = None,
+        outcome: EpisodeOutcome | None = None,
     ) -> int:
         """Publish one transition; waits while the outbox is full (the replay is behind). Returns its seq.
 
-        Call it from one thread (the actor loop)."""
+        ``outcome`` rides the episode's last transition to the replay, which records the episode durably
+        when it stores that transition (so the record is as reliable as the data). Call it from one thread
+        (the actor loop)."""
         with self._cond:
             if not self._cond.wait_for(lambda: not self.outbox.full, timeout=timeout):
                 raise TimeoutError(
@@ -172,6 +181,7 @@ class TransitionSender:
             seq=seq,
             policy_version=policy_version,
             compress=self.compress,
+            outcome=outcome,
         )
         with self._cond:
             self.outbox.add(seq, payload, time.monotonic())

@@ -100,5 +100,6 @@ class RunDir:
 
     @property
     def episodes(self) -> Path:
-        """One JSON line per finished self-play episode, appended across continued runs."""
-        return self.root / "episodes.jsonl"
+        """One CSV row per finished self-play episode (``common.episodes``, written by the replay), appended
+        across continued runs."""
+        return self.root / "episodes.csv"

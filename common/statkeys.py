@@ -20,6 +20,9 @@ class ActorStat:
     POLICY = "policy"  # the actor's policy kind: learned, random or expert
     STEPS_PER_S = "steps_per_s"
     UNACKED = "unacked"
+    HELD_S = "held_s"  # seconds this actor incarnation was held back by the replay's rate limiter
+    WAITING = "waiting"  # in the stats sent while the actor waits: "pretrain" (no episode in that message)
+    LEARNER_STEP = "learner_step"  # the learner step of the newest weights held
 
 
 class LearnerStat:
@@ -28,6 +31,7 @@ class LearnerStat:
     STEP = "step"
     VERSION = "version"
     PHASE = "phase"
+    PRETRAIN_STEPS = "pretrain_steps"  # with STEP: the progress line's "pretrain 120/300"
     PAUSED = "paused"
     STEPS_PER_S = "steps_per_s"
     SAMPLES_PER_S = "samples_per_s"
@@ -51,8 +55,22 @@ class ReplayStat:
     RETRIES = "retries"
     DUPLICATES = "duplicates"
     REJECTED = "rejected"
-    SAMPLES_PER_INSERT = "samples_per_insert"
+    SAMPLES_PER_INSERT = "samples_per_insert"  # measured by this replay process (restored counts excluded)
+    SPI_BAND = "spi_band"  # [spi - error, spi + error]: where the two-sided limiter keeps the ratio
+    LEARNER_WAIT_S = "learner_wait_s"  # seconds the learner was refused by the ratio
+    ACTOR_HOLD_S = "actor_hold_s"  # seconds the actors were told to hold
+    FLOW = "flow"  # the flow state now: "hold" or "go"
+    EPISODES = "episodes"  # self-play episode records in the run folder's episodes.csv
     FRAMES = "frames"
     LOG_RECORDS = "log_records"
     INSERT_RATE = "insert_rate"
     SAMPLE_RATE = "sample_rate"
+
+
+def learner_phase(data: dict) -> str:
+    """The learner's phase as the progress line and ``asrse3 status`` show it: ``pretrain 120/300`` while
+    pretraining, ``selfplay`` after, ``-`` before the first learner stats."""
+    phase = data.get(LearnerStat.PHASE, "-")
+    if phase == "pretrain" and LearnerStat.PRETRAIN_STEPS in data:
+        return f"pretrain {data.get(LearnerStat.STEP, 0)}/{data[LearnerStat.PRETRAIN_STEPS]}"
+    return str(phase)

@@ -14,7 +14,7 @@ from common.config import Config, TransportConfig, load_config
 from common.errors import TransportError, UsageError
 from common.keys import Keys
 from common.rundir import RunDir
-from common.statkeys import ActorStat, LearnerStat, ReplayStat
+from common.statkeys import ActorStat, LearnerStat, ReplayStat, learner_phase
 
 
 def collect(transport: TransportConfig, run: str, seconds: float) -> dict[str, Any]:
@@ -63,12 +63,26 @@ def render(picture: dict[str, Any]) -> str:
             f"insert {rep.get(ReplayStat.INSERT_RATE, 0):.1f}/s  sample {rep.get(ReplayStat.SAMPLE_RATE, 0):.1f}/s  "
             f"rejected {rep.get(ReplayStat.REJECTED, {})}"
         )
+        if ReplayStat.SPI_BAND in rep:
+            lo, hi = rep[ReplayStat.SPI_BAND]
+            lines.append(
+                f"limiter: samples/insert {rep.get(ReplayStat.SAMPLES_PER_INSERT, 0):.2f} (band {lo:.2f}-{hi:.2f})"
+                f"  actors {rep.get(ReplayStat.FLOW, '?')}  learner waited {rep.get(ReplayStat.LEARNER_WAIT_S, 0):.0f} s"
+                f"  actors held {rep.get(ReplayStat.ACTOR_HOLD_S, 0):.0f} s  episode records {rep.get(ReplayStat.EPISODES, 0)}"
+            )
     if lrn := latest.get("learner/0"):
         lines.append(
-            f"learner: step {lrn.get(LearnerStat.STEP, '?')}  phase {lrn.get(LearnerStat.PHASE, '?')}  "
+            f"learner: step {lrn.get(LearnerStat.STEP, '?')}  phase {learner_phase(lrn)}  "
             f"weights v{lrn.get(LearnerStat.VERSION, '?')}  {lrn.get(LearnerStat.STEPS_PER_S, 0):.2f} steps/s  "
             f"policy lag {lrn.get(LearnerStat.POLICY_LAG, '?')}"
         )
+    waiting = sorted(
+        k.removeprefix("actor/")
+        for k, v in latest.items()
+        if k.startswith("actor/") and ActorStat.WAITING in v
+    )
+    if waiting:
+        lines.append(f"actors:  waiting for the learner's self-play weights: {', '.join(waiting)}")
     eps = picture["episodes"]
     if eps:
         rate = sum(bool(e[ActorStat.SUCCESS]) for e in eps) / len(eps)

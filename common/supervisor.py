@@ -36,13 +36,14 @@ import zenoh
 
 from common.cli import EXIT_USAGE, ROLE_CHECKS, add_config_args, command, resolve
 from common.config import Config, load_config
+from common.episodes import read_episodes, success_curve
 from common.errors import UsageError
 from common.keys import Keys
 from common.metrics import finish, open_recorder
 from common.progress import Progress
 from common.rundir import RunDir
 from common.runtime import RunOutcome, Stop, install_stop_signals
-from common.statkeys import ActorStat, LearnerStat
+from common.statkeys import ActorStat, LearnerStat, learner_phase
 from common.transport import free_port
 from common.webviewer import VIEWER_MODES, Viewer, prepare_viz
 
@@ -121,33 +122,25 @@ class Role:
 
 
 class RunStats:
-    """What the supervisor hears on ``stats/**``: episode results and the latest learner/replay stats."""
+    """What the supervisor hears on ``stats/**``: self-play episode results (expert actors' demonstrations
+    are not counted) and the latest learner/replay stats. Lossy (stats use DROP): the live progress line
+    uses it, ``summary.json``'s curve comes from the durable episode records."""
 
     def __init__(self, window: int = 100) -> None:
         self.lock = threading.Lock()
         self.episodes = 0
         self.successes = 0
         self.recent: deque[float] = deque(maxlen=window)
-        self.curve: list[dict[str, float]] = []
         self.latest: dict[str, dict[str, Any]] = {}
-        self.t0 = time.monotonic()
 
     def on_stats(self, role: str, ident: str, data: dict[str, Any]) -> None:
         with self.lock:
             self.latest[f"{role}/{ident}"] = data
-            if role == "actor" and ActorStat.SUCCESS in data:
+            if role == "actor" and ActorStat.SUCCESS in data and data.get(ActorStat.POLICY) != "expert":
                 success = bool(data[ActorStat.SUCCESS])
                 self.episodes += 1
                 self.successes += int(success)
                 self.recent.append(float(success))
-                self.curve.append(
-                    {
-                        "wall_s": round(time.monotonic() - self.t0, 2),
-                        "episodes": self.episodes,
-                        "success_rate_window": sum(self.recent) / len(self.recent),
-                        "policy_version": data.get(ActorStat.POLICY_VERSION, -1),
-                    }
-                )
 
     def snapshot(self) -> dict[str, Any]:
         with self.lock:
@@ -159,7 +152,6 @@ class RunStats:
                 "success_rate_window": sum(self.recent) / len(self.recent) if self.recent else 0.0,
                 "learner": learner,
                 "replay": replay,
-                "curve": list(self.curve),
             }
 
 
@@ -392,7 +384,7 @@ class Supervisor:
             episodes=snap["episodes"],
             success=round(snap["success_rate_window"], 3),
             step=learner.get(LearnerStat.STEP, 0),
-            phase=learner.get(LearnerStat.PHASE, "-"),
+            phase=learner_phase(learner),
             version=learner.get(LearnerStat.VERSION, 0),
         )
         if not self.stop.is_set():
@@ -470,7 +462,20 @@ class Supervisor:
             "replay": snap["replay"],
             "restarts": {r.name: r.restarts for r in self.roles},
             "exit_codes": {r.name: r.exit_codes for r in self.roles},
-            "curve": snap["curve"],
+            **self._episode_curve(),
+        }
+
+    def _episode_curve(self) -> dict[str, Any]:
+        """The paper's metric from the durable records: success over the last ``run.success_window``
+        self-play episodes against episodes (the whole run, continued runs included)."""
+        window, path = self.cfg.run.success_window, self.run_dir.episodes
+        rows = read_episodes(path) if path.is_file() else None
+        curve = success_curve(rows, window) if rows is not None else []
+        return {
+            "success_window": window,
+            "episodes_recorded": curve[-1]["episodes"] if curve else 0,
+            "success_rate_last_window": curve[-1]["success_rate"] if curve else 0.0,
+            "curve": curve,
         }
 
     def _summarise(self, seconds: float) -> int:

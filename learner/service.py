@@ -5,9 +5,11 @@ first ``learner.pretrain_steps`` steps, ``selfplay`` after; a *retry* reply from
 makes the prefetch thread wait, so the learner slows instead of oversampling), ``Agent.update``, and
 
 - every ``learner.weights_every`` steps (the target update happens at the same steps with the default
-  config) snapshot the online weights and hand them to the weights thread, which encodes the wire
-  ``weights`` message (version, step, arch, tensors, checksum), publishes it on ``weights`` and keeps it to
-  answer ``weights/latest``; versions only ever grow, across restarts too (``learner.versions``);
+  config), and at the step pretraining ends, snapshot the online weights and hand them to the weights
+  thread, which encodes the wire ``weights`` message (version, step, arch, phase, tensors, checksum),
+  publishes it on ``weights`` and keeps it to answer ``weights/latest``; versions only ever grow,
+  across restarts too (``learner.versions``). Actors play only with ``selfplay``-phase weights, so self-play starts with the
+  first snapshot after pretraining (logged as "first self-play weights: version V at step S");
 - every ``learner.checkpoint_seconds`` write ``<run dir>/learner.ckpt`` atomically (and at the end);
 - every ``STATS_SECONDS`` publish ``stats/learner/0``: loss terms, TD error, steps/s, samples/s, policy lag
   (newest published version − the policy version of the self-play rows in the batch), replay retries;
@@ -41,7 +43,7 @@ from common.statkeys import LearnerStat
 from common.transport import DataPublisher, QueueQueryable
 from common.viz import Viz
 from common.wire import SELFPLAY_TABLE, BatchMessage, WireSpec, encode_weights
-from learner.agent import Agent
+from learner.agent import make_agent
 from learner.batches import Prefetcher, ReplayBatches
 from learner.checkpoint import load_checkpoint, restore_rng, save_checkpoint
 from learner.training import Trainer, configure_torch
@@ -62,7 +64,7 @@ class WeightsServer:
         self.run = ""  # the learner's run identity the messages carry (set by the service)
         self._pub = DataPublisher(session, keys.weights, block=True)
         self._queryable = QueueQueryable(session, keys.weights_latest)
-        self._pending: tuple[int, int, dict[str, np.ndarray]] | None = None
+        self._pending: tuple[int, int, str, dict[str, np.ndarray]] | None = None
         self._waiting: list[zenoh.Query] = []
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -73,19 +75,19 @@ class WeightsServer:
         self._thread = threading.Thread(target=self._run, name="learner-weights", daemon=True)
         self._thread.start()
 
-    def submit(self, version: int, step: int, tensors: dict[str, np.ndarray]) -> None:
-        """Queue a snapshot; a snapshot not yet encoded is replaced by the newer one."""
+    def submit(self, version: int, step: int, phase: str, tensors: dict[str, np.ndarray]) -> None:
+        """Queue a snapshot taken in ``phase``; a snapshot not yet encoded is replaced by the newer one."""
         with self._lock:
-            self._pending = (version, step, tensors)
+            self._pending = (version, step, phase, tensors)
 
     def _encode_pending(self) -> None:
         with self._lock:
             pending, self._pending = self._pending, None
         if pending is None:
             return
-        version, step, tensors = pending
+        version, step, phase, tensors = pending
         data = encode_weights(
-            version, step, self.arch, tensors, compress=self.compress, bf16=self.bf16, run=self.run
+            version, step, self.arch, tensors, self.compress, phase, bf16=self.bf16, run=self.run
         )
         self._pub.put(data)
         self.latest, self.latest_version = data, version
@@ -134,8 +136,9 @@ class LearnerService(Service):
         self.run_dir = (run_dir if isinstance(run_dir, RunDir) else RunDir(run_dir)).create()
         self.checkpoint_path = self.run_dir.checkpoint
         self.spec = WireSpec.from_config(cfg)
-        self.agent = Agent(cfg)
+        self.agent = make_agent(cfg)
         self.version = 0
+        self.published_phase = ""  # phase of the last weights published by this process
         self.trainer = Trainer(self.agent, self.checkpoint, lc.checkpoint_seconds)
         if resume:
             self._resume(resume)
@@ -189,7 +192,11 @@ class LearnerService(Service):
 
     def _publish_weights(self) -> None:
         self.version = self.versions.next()  # persisted first: never reused, even after a crash
-        self.weights.submit(self.version, self.agent.step, self.agent.weights())
+        phase = self.phase
+        if phase == "selfplay" and self.published_phase != "selfplay":
+            log.info("first self-play weights: version %d at step %d", self.version, self.agent.step)
+        self.published_phase = phase
+        self.weights.submit(self.version, self.agent.step, phase, self.agent.weights())
 
     def _track(self, reply: BatchMessage) -> None:
         selfplay = reply.table == SELFPLAY_TABLE
@@ -203,6 +210,7 @@ class LearnerService(Service):
             LearnerStat.STEP: self.agent.step,
             LearnerStat.VERSION: self.version,
             LearnerStat.PHASE: self.phase,
+            LearnerStat.PRETRAIN_STEPS: self.cfg.learner.pretrain_steps,
             LearnerStat.PAUSED: self.paused,
             LearnerStat.STEPS_PER_S: steps_per_s,
             LearnerStat.SAMPLES_PER_S: steps_per_s * self.cfg.learner.batch_size,
@@ -242,7 +250,8 @@ class LearnerService(Service):
         self.trainer.train_step(reply.batch)
         self._track(reply)
         self._log_viz()
-        if self.weights_timer.due():
+        due = self.weights_timer.due()
+        if due or self.agent.step == self.cfg.learner.pretrain_steps:  # self-play starts without waiting
             self._publish_weights()
 
     def run(self) -> dict[str, Any]:

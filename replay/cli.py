@@ -12,7 +12,7 @@ from common.rundir import RunDir
 
 
 def check_config(cfg: Config, run_dir: RunDir) -> None:
-    """Refuse an expert dataset that is missing or was recorded for another action space or image size."""
+    """Refuse an expert dataset that is missing or was recorded for another task, action space or image size."""
     from common.dataset import scan_dataset
     from common.wire import WireSpec
     from replay.service import check_dataset_header
@@ -25,7 +25,7 @@ def check_config(cfg: Config, run_dir: RunDir) -> None:
             f"expert dataset '{path}' does not exist; make it with "
             f"`asrse3 expert --task {cfg.env.task} --action-space {cfg.env.action_space} --out FILE`"
         )
-    check_dataset_header(scan_dataset(path).header, WireSpec.from_config(cfg), path)
+    check_dataset_header(scan_dataset(path).header, WireSpec.from_config(cfg), path, cfg.env.task)
 
 
 @command("asrse3 replay")

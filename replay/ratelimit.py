@@ -7,11 +7,12 @@ insert; ``SampleToInsertRatio`` keeps the measured ratio inside ``[spi − error
 - the learner: a batch of n is served only when the tables hold ``min_size`` transitions and
   ``samples + n <= (spi + error) · inserts`` (in pretraining only ``min_size`` applies: the expert data is
   fixed, and pretraining batches are not counted);
-- the actors (``replay.limit_actors``): they are told to *hold* while the ratio is below ``hold_at =
-  spi − error / 2`` (inserts run ahead of ``samples / hold_at``) and the learner is free to sample, and *go*
-  again once the learner has caught up. Inserts themselves are never refused: a transition in flight when
-  the hold starts is still stored, which is why the gate closes halfway into the lower half of the band —
-  the few transitions in flight cannot carry a run's ratio below ``spi − error``.
+- the actors (``replay.limit_actors``): they are told to *hold* while ``samples < hold_at · (inserts +
+  pending)`` with ``hold_at = spi − error / 2`` and the learner is free to sample, and *go* again once the
+  learner has caught up. Inserts themselves are never refused: an actor in the middle of an env step when
+  the hold starts still sends that step's transition, so ``pending`` (the number of actors inserting
+  lately: one step each in flight) is counted in advance, and the gate closes halfway into the lower half
+  of the band — what is in flight cannot carry a run's ratio below ``spi − error``.
 
 Neither side can wait for the other forever: actors are held only while ``samples + max_batch <=
 (spi + error) · inserts`` (the learner may sample) and never while the tables are below ``min_size`` (the
@@ -132,14 +133,15 @@ class RateLimiter:
         if phase == "selfplay":
             self.samples += n
 
-    def flow(self, size: int, now: float = 0.0) -> str:
-        """``hold`` while the actors are ahead of the learner (and the learner may sample), else ``go``."""
+    def flow(self, size: int, now: float = 0.0, pending: int = 0) -> str:
+        """``hold`` while the actors are ahead of the learner (and the learner may sample), else ``go``;
+        ``pending``: transitions expected before a hold can take effect (one per active actor)."""
         lim = self.limits
         held = (
             lim.limit_actors
             and lim.lower > 0
             and size >= lim.min_size
-            and self.samples < lim.hold_at * self.inserts
+            and self.samples < lim.hold_at * (self.inserts + pending)
             and self.samples + self._largest <= lim.upper * self.inserts
         )
         if held and self._held_since is None:

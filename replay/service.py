@@ -15,7 +15,16 @@ Threads, none of which blocks a Zenoh callback (callbacks only enqueue):
 - sampler: answers sample requests (``wire.encode_sample_request(batch_size, phase)``) with a batch
   (``wire.decode_sample_reply`` → ``BatchMessage``) pre-packed after the previous reply, or with a
   ``Retry(reason, after)`` while the tables are below ``min_size`` or the rate limiter holds the learner back.
-- stats: sizes, totals, insert / sample rates, rejected counts by reason, samples per insert.
+- flow: after every ingest round and every answer the two-sided rate limiter (``replay.ratelimit``) decides
+  whether the self-play actors must hold; ``common.flow.FlowPublisher`` puts hold / go on ``flow`` when that
+  changes and refreshes it with the stats.
+- stats: sizes, totals, insert / sample rates, rejected counts by reason, the measured samples per insert
+  with its band, how long the learner was refused and the actors held, the episode records written.
+
+Episode records: the last transition of a self-play episode carries its ``EpisodeOutcome``; when that
+transition is first stored, its row goes to ``RunDir.episodes`` (``common.episodes.EpisodeLog``) — written
+before the segment-log record and fsync'ed before the ack, so an acknowledged episode is always recorded,
+and skipped when its (actor, incarnation, episode) is already there, so a resend never records it twice.
 
 Restart: the tables are rebuilt from the segment logs (``<storage>/expert``, never pruned, and
 ``<storage>/selfplay``, pruned to ``selfplay_capacity`` records) after the expert dataset, so every
@@ -39,12 +48,15 @@ import zenoh
 
 from common.config import Config
 from common.dataset import DatasetError, iter_dataset, scan_dataset
+from common.episodes import EpisodeLog, EpisodeRecord
+from common.flow import FlowPublisher
 from common.keys import Keys
 from common.rundir import RunDir
 from common.runtime import RoleRuntime, RunOutcome, Service, Stop
 from common.statkeys import ReplayStat
 from common.transport import QueueQueryable, QueueSubscriber
 from common.wire import (
+    TransitionMessage,
     WireError,
     WireSpec,
     decode_sample_request,
@@ -64,12 +76,14 @@ log = logging.getLogger(__name__)
 STATS_SECONDS = 1.0
 INGEST_ROUND = 256  # messages per ingest round (one fsync and one ack per actor per round)
 RETRY_AFTER = 0.05  # seconds a refused learner is asked to wait
+ACTIVE_SECONDS = 5.0  # an actor that inserted this recently may have one env step in flight (flow control)
 FINAL_DRAIN_SECONDS = 2.0  # longest the ingest goes on after a stop, while transitions still arrive
 
 
-def check_dataset_header(header: dict[str, Any], spec: WireSpec, path: str) -> None:
-    """Refuse an expert dataset recorded for another action space or image size."""
+def check_dataset_header(header: dict[str, Any], spec: WireSpec, path: str, task: str) -> None:
+    """Refuse an expert dataset recorded for another task, action space or image size."""
     want = {
+        "task": task,
         "action_space": spec.action_space,
         "heightmap_size": spec.heightmap_size,
         "in_hand_channels": spec.in_hand_channels,
@@ -94,19 +108,22 @@ class ReplayService(Service):
     ) -> None:
         self.cfg = cfg
         self.spec = WireSpec.from_config(cfg)
-        self.storage_dir = (run_dir or RunDir.for_config(cfg)).replay_storage(cfg)
+        run_dir = run_dir or RunDir.for_config(cfg)
+        self.storage_dir = run_dir.replay_storage(cfg)
         rc = cfg.replay
         expert_path = expert_path or rc.expert_path
         scan = scan_dataset(expert_path) if expert_path else None
         if scan is not None:
-            check_dataset_header(scan.header, self.spec, expert_path)
+            check_dataset_header(scan.header, self.spec, expert_path, cfg.env.task)
         self.storage = ReplayStorage(
             self.spec,
             rc.selfplay_capacity,
             rc.expert_fraction,
             expert_capacity=max(1024, scan.rows if scan else 0),
         )
-        self.limiter = RateLimiter(rc.min_size, rc.samples_per_insert, rc.spi_error)
+        self.limiter = RateLimiter.from_config(rc, cfg.learner.batch_size)
+        self._flow_lock = threading.Lock()
+        self._last_insert: dict[str, float] = {}  # self-play actor -> monotonic time of its last insert
         self.admission = Admission(rc.sender_messages_per_s, rc.sender_bytes_per_s, rc.sender_burst_seconds)
         self.delivery = Delivery()
         self.rng = np.random.default_rng(seed)
@@ -121,6 +138,7 @@ class ReplayService(Service):
                 files.enter_context(contextlib.closing(SegmentLog(self.storage_dir / name, rc.segment_bytes)))
                 for name in TABLE_NAMES
             )
+            self.episodes = files.enter_context(contextlib.closing(EpisodeLog(run_dir.episodes)))
             if scan is not None:
                 batches = (batch for _, batch in iter_dataset(expert_path, self.spec))
                 n = self.storage.add_expert_batches(batches)
@@ -145,6 +163,7 @@ class ReplayService(Service):
         with rt.guard():
             self.transitions = rt.enter(QueueSubscriber(rt.session, rt.keys.transitions_all))
             self.queryable = rt.enter(QueueQueryable(rt.session, rt.keys.sample))
+            self.flow = rt.enter(FlowPublisher(rt.session, rt.keys))
             rt.announce()
 
     # -- restore ----------------------------------------------------------------------------------------
@@ -190,6 +209,8 @@ class ReplayService(Service):
             self.storage.end_streams(msg.actor, msg.incarnation)
         code = EXPERT if msg.transition.expert else SELFPLAY
         if persist:
+            if code == SELFPLAY and msg.outcome is not None:
+                self._record_episode(msg)
             self.logs[code].append(raw)
         self.storage.add(
             msg.transition,
@@ -203,6 +224,36 @@ class ReplayService(Service):
         self.inserted[code] += 1
         if code == SELFPLAY:
             self.limiter.insert()
+            if persist:
+                self._last_insert[msg.actor] = time.monotonic()
+
+    def _record_episode(self, msg: TransitionMessage) -> None:
+        """The durable row of the self-play episode that ``msg`` (its last transition) ends."""
+        out = msg.outcome
+        record = EpisodeRecord(
+            actor=msg.actor,
+            incarnation=msg.incarnation,
+            episode=msg.episode,
+            policy_version=msg.policy_version,
+            learner_step=out.learner_step,
+            reward=float(msg.transition.reward),
+            length=msg.t + 1,
+            success=out.success,
+            invalid_reason=out.invalid_reason,
+            time=time.time(),
+        )
+        self.episodes.append([record])
+        self.episodes.flush()  # to the OS before the segment-log record: a crash cannot keep one without the other
+
+    def _update_flow(self) -> None:
+        """Tell the actors to hold or go, as the rate limiter says now (from the ingest and sample threads)."""
+        sizes = self.storage.sizes()
+        with self._flow_lock:
+            now = time.monotonic()
+            active = sum(now - t < ACTIVE_SECONDS for t in list(self._last_insert.values()))
+            state = self.limiter.flow(sizes["expert"] + sizes["selfplay"], now, pending=active)
+            lim = self.limiter
+            self.flow.update(state, lim.inserts, lim.samples, lim.ratio, now)
 
     def ingest(self, items: list[tuple[str, bytes]]) -> dict[tuple[str, int], list[int]]:
         """One ingest round: returns the seqs to acknowledge per (actor, incarnation), logs synced."""
@@ -234,6 +285,7 @@ class ReplayService(Service):
             else:
                 self._store(msg, data, persist=True)
             acks[(msg.actor, msg.incarnation)].append(msg.seq)
+        self.episodes.sync()
         for lg in self.logs:
             lg.sync()
             if lg.needs_roll:
@@ -245,6 +297,7 @@ class ReplayService(Service):
         acks = self.ingest([first, *sub.drain(INGEST_ROUND - 1)])
         for (actor, incarnation), seqs in acks.items():
             self.session.put(self.keys.acks(actor), encode_ack(actor, incarnation, seqs))
+        self._update_flow()
 
     def _ingest_loop(self, sub: QueueSubscriber) -> None:
         while not self.stop.is_set():
@@ -284,7 +337,7 @@ class ReplayService(Service):
             return encode_retry(f"bad sample request: {exc}", 1.0), None
         sizes = self.storage.sizes()
         size = sizes["expert"] if req.phase == "pretrain" else sizes["expert"] + sizes["selfplay"]
-        reason = self.limiter.check(req.batch_size, req.phase, size)
+        reason = self.limiter.check(req.batch_size, req.phase, size, time.monotonic())
         ident = (req.batch_size, req.phase)
         reply = None if reason else prepacked.pop(ident, None) or self.build_batch(*ident)
         if reply is None:
@@ -302,6 +355,7 @@ class ReplayService(Service):
                 continue
             reply, ident = self.answer(QueueQueryable.payload(query), prepacked)
             QueueQueryable.reply(query, reply)
+            self._update_flow()
             if ident is not None:
                 batch = self.build_batch(*ident)
                 if batch is not None:
@@ -309,6 +363,7 @@ class ReplayService(Service):
 
     # -- stats / control --------------------------------------------------------------------------------
     def stats(self) -> dict[str, Any]:
+        learner_wait, actor_hold = self.limiter.waits(time.monotonic())
         return {
             ReplayStat.SIZES: self.storage.sizes(),
             ReplayStat.INSERTED: dict(zip(TABLE_NAMES, self.inserted, strict=True)),
@@ -316,7 +371,12 @@ class ReplayService(Service):
             ReplayStat.RETRIES: self.retries,
             ReplayStat.DUPLICATES: self.duplicates,
             ReplayStat.REJECTED: dict(self.rejected),
-            ReplayStat.SAMPLES_PER_INSERT: self.limiter.ratio,
+            ReplayStat.SAMPLES_PER_INSERT: self.limiter.measured,
+            ReplayStat.SPI_BAND: [self.limiter.limits.lower, self.limiter.limits.upper],
+            ReplayStat.LEARNER_WAIT_S: learner_wait,
+            ReplayStat.ACTOR_HOLD_S: actor_hold,
+            ReplayStat.FLOW: self.flow.state,
+            ReplayStat.EPISODES: len(self.episodes),
             ReplayStat.FRAMES: {t.name: t.frames_live for t in self.storage.tables},
             ReplayStat.LOG_RECORDS: [lg.records for lg in self.logs],
         }
@@ -331,6 +391,7 @@ class ReplayService(Service):
             data[ReplayStat.SAMPLE_RATE] = (self.samples_served - last[1]) / dt
             last, last_t = (sum(self.inserted), self.samples_served), now
             self.runtime.publish_stats(data)
+            self._update_flow()  # also the refresh of an unchanged state
 
     # -- lifetime ---------------------------------------------------------------------------------------
     def _guarded(self, loop: Callable[..., None], *args: Any) -> None:

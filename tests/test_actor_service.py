@@ -66,7 +66,8 @@ class Harness:
             **TINY,
             "run": {"name": self.run, "seed": 1},
             "transport": {"connect": [f"tcp/127.0.0.1:{self.port}"], "shared_memory": False},
-            "replay": {"storage_dir": str(tmp / "replay"), "min_size": 1},
+            # actor mechanics only: no replay-side flow control here (tests/test_flow_control.py covers it)
+            "replay": {"storage_dir": str(tmp / "replay"), "min_size": 1, "limit_actors": False},
         }
         for section, values in extra.items():
             data[section] = {**data.get(section, {}), **values}

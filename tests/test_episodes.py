@@ -71,7 +71,13 @@ def test_success_curve_over_1000_episodes_from_the_records(tmp_path):
     log.close()
     curve = success_curve(read_episodes(path), window=1000, points=301)
     by_n = {p["episodes"]: p["success_rate"] for p in curve}
-    assert curve[-1] == {"episodes": 3000, "success_rate": 1.0, "policy_version": 3, "learner_step": 120}
+    assert curve[-1] == {
+        "episodes": 3000,
+        "success_rate": 1.0,
+        "policy_version": 3,
+        "learner_step": 120,
+        "wall_s": 2999.0,
+    }
     assert by_n[1500] == 0.0 and by_n[2000] == pytest.approx(0.5) and by_n[2500] == 1.0
     assert len(curve) <= 301 and curve[0]["episodes"] == 1
     EpisodeLog(tmp_path / "none.csv").close()

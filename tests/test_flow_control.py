@@ -2,20 +2,37 @@
 
 Unit part: the limiter's bounds, its no-deadlock guarantee over every reachable state of a small model, the
 wait accounting, and the flow message codec. Zenoh part: a real FlowPublisher → FlowGate round trip on
-loopback (hold blocks, go releases, a hold nobody refreshes lapses).
+loopback (hold blocks, go releases, a hold nobody refreshes lapses), then the real replay service
+(``asrse3 replay``) with real outboxes: a slow learner holds the actors inside the band, a slow actor makes
+the learner wait, and every acknowledged transition is logged exactly once while actors are held.
 """
 
+import subprocess
 import threading
 import time
+from pathlib import Path
 
+import numpy as np
 import pytest
+import yaml
+from conftest import episode, free_port, start_cli
 
-from common.config import TransportConfig
+from common.config import TransportConfig, load_config
 from common.flow import HOLD_TTL, FlowGate, FlowPublisher, decode_flow, encode_flow
 from common.keys import Keys
-from common.transport import open_session
-from common.wire import WireError
+from common.outbox import TransitionSender
+from common.transport import DataPublisher, QueueSubscriber, open_session, request_batch
+from common.wire import (
+    BatchMessage,
+    Retry,
+    WireError,
+    WireSpec,
+    decode_stats,
+    decode_transition,
+    encode_control,
+)
 from replay.ratelimit import GO, HOLD, RateLimiter, SampleToInsertRatio
+from replay.segment_log import SegmentLog
 
 
 def test_limits_are_validated_with_the_key_named():
@@ -45,6 +62,14 @@ def test_learner_waits_above_the_band_and_actors_below_it():
     lim.sampled(32, "selfplay")
     assert lim.flow(size=100) == GO
     assert RateLimiter(32, 6.4, 0.5, limit_actors=False).flow(size=100) == GO
+
+
+def test_steps_in_flight_are_counted_before_they_arrive():
+    lim = RateLimiter(min_size=1, samples_per_insert=6.4, error=0.5, max_batch=32)
+    lim.insert(100)
+    lim.sampled(616, "selfplay")  # 6.16 per insert: above hold_at 6.15, so go ...
+    assert lim.flow(size=200) == GO
+    assert lim.flow(size=200, pending=2) == HOLD  # ... unless two actors' steps in flight would undercut it
 
 
 @pytest.mark.parametrize("spi,error,batch", [(6.4, 0.5, 32), (6.4, 0.0, 32), (1.0, 0.25, 7), (20.0, 5.0, 64)])
@@ -152,3 +177,157 @@ def test_gate_holds_until_go_over_zenoh(zenoh_pair):
     finally:
         pub.close()
         gate.close()
+
+
+# -- the replay service holding real senders back --------------------------------------------------------
+class ReplayProcess:
+    """``asrse3 replay`` as a subprocess listening on loopback, and a test session connected to it."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.port = free_port()
+        self.run = f"flow{self.port}"
+        self.keys = Keys(self.run)
+        self.storage = tmp / "replay"
+        self.config = tmp / "run.yaml"
+        cfg = {
+            "run": {"name": self.run, "out_dir": str(tmp / "runs")},
+            "transport": {"listen": [f"tcp/127.0.0.1:{self.port}"]},
+            "learner": {"batch_size": BATCH},
+            "replay": {"storage_dir": str(self.storage), "min_size": 1, "selfplay_capacity": 100_000},
+        }
+        self.config.write_text(yaml.safe_dump(cfg))
+        self.cfg = load_config(self.config)
+        self.log = tmp / "replay.log"
+        self.proc = start_cli(
+            "replay", "--config", str(self.config), stdout=self.log.open("a"), stderr=subprocess.STDOUT
+        )
+        self.session = open_session(TransportConfig(connect=[f"tcp/127.0.0.1:{self.port}"]))
+        self.stats_sub = QueueSubscriber(self.session, self.keys.stats("replay", 0))
+        deadline = time.monotonic() + 60
+        alive = self.keys.alive("replay", 0)
+        while not any(r.ok is not None for r in self.session.liveliness().get(alive, timeout=0.5)):
+            assert self.proc.poll() is None and time.monotonic() < deadline, self.log.read_text()
+            time.sleep(0.2)
+
+    def stats(self) -> dict:
+        """The replay's next stats message."""
+        self.stats_sub.drain(1000)
+        item = self.stats_sub.get(timeout=10.0)
+        assert item is not None, "no stats from the replay"
+        return decode_stats(item[1]).data
+
+    def stop_and_count(self) -> list[tuple[str, int, int]]:
+        """Stop the replay cleanly; the (actor, incarnation, seq) of every self-play record it logged."""
+        DataPublisher(self.session, self.keys.control).put(encode_control("stop", "replay"))
+        assert self.proc.wait(timeout=30) == 0, self.log.read_text()
+        spec = WireSpec.from_config(self.cfg)
+        return [
+            (m.actor, m.incarnation, m.seq)
+            for m in (
+                decode_transition(item, spec)
+                for kind, item in SegmentLog(self.storage / "selfplay").replay()
+                if kind == "record"
+            )
+        ]
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.session.close()
+
+
+BATCH = 32
+
+
+def actor_loop(replay: ReplayProcess, name: str, stop: threading.Event, delay: float, out: dict) -> None:
+    """A self-play actor without an env: one transition per 'step', each step only while the flow says go."""
+    steps = episode(np.random.default_rng(0), 5)
+    sender = TransitionSender(replay.session, replay.keys, name, 0, outbox_size=64, resend_seconds=0.5)
+    gate = FlowGate(replay.session, replay.keys, name)
+    sent = 0
+    while not stop.is_set():
+        gate.wait(stop)
+        if stop.is_set():
+            break
+        sender.send(steps[sent % 5], episode=sent // 5, t=sent % 5)
+        sent += 1
+        time.sleep(delay)
+    out[name] = {
+        "sent": sent,
+        "flushed": sender.flush(30.0),
+        "held_s": gate.held_s,
+        "acked": sender.outbox.acked,
+    }
+    sender.close()
+    gate.close()
+
+
+def learner_loop(replay: ReplayProcess, stop: threading.Event, delay: float, out: dict) -> None:
+    """A learner that samples self-play batches, ``delay`` seconds of 'training' per batch."""
+    spec = WireSpec.from_config(replay.cfg)
+    batches = retries = 0
+    while not stop.is_set():
+        reply = request_batch(replay.session, replay.keys, spec, BATCH, "selfplay", 5.0)
+        if isinstance(reply, BatchMessage):
+            batches += 1
+            time.sleep(delay)
+        else:
+            retries += 1
+            time.sleep(reply.after if isinstance(reply, Retry) else 0.05)
+    out["learner"] = {"batches": batches, "retries": retries}
+
+
+def run_sides(replay: ReplayProcess, actors: int, actor_delay: float, learner_delay: float, seconds: float):
+    out: dict = {}
+    stop_actors, stop_learner = threading.Event(), threading.Event()
+    threads = [
+        threading.Thread(target=actor_loop, args=(replay, f"a{i}", stop_actors, actor_delay, out))
+        for i in range(actors)
+    ]
+    learner = threading.Thread(target=learner_loop, args=(replay, stop_learner, learner_delay, out))
+    for t in [*threads, learner]:
+        t.start()
+    time.sleep(seconds)
+    stop_actors.set()
+    for t in threads:
+        t.join(timeout=60)
+    stop_learner.set()
+    learner.join(timeout=60)
+    time.sleep(1.5)  # one more stats period, after the last insert and sample
+    return out, replay.stats()
+
+
+@pytest.fixture
+def replay_process(tmp_path):
+    r = ReplayProcess(tmp_path)
+    yield r
+    r.close()
+
+
+def test_slow_learner_holds_actors_inside_the_band_and_loses_nothing(replay_process):
+    # actors as fast as a quick simulator (100 steps/s each), a learner at 10 batches/s: the learner is slow
+    out, stats = run_sides(replay_process, actors=2, actor_delay=0.01, learner_delay=0.1, seconds=8.0)
+    lower, upper = 6.4 - 0.5, 6.4 + 0.5
+    assert lower <= stats["samples_per_insert"] <= upper, stats
+    assert stats["actor_hold_s"] > 2.0 and all(out[a]["held_s"] > 2.0 for a in ("a0", "a1")), (stats, out)
+    # nothing lost or duplicated while held: every acknowledged transition is logged exactly once
+    ids = replay_process.stop_and_count()
+    assert all(out[a]["flushed"] for a in ("a0", "a1"))
+    assert (
+        len(ids)
+        == len(set(ids))
+        == sum(out[a]["sent"] for a in ("a0", "a1"))
+        == sum(out[a]["acked"] for a in ("a0", "a1"))
+    )
+    assert stats["inserted"]["selfplay"] == len(ids)
+
+
+def test_slow_actor_makes_the_learner_wait(replay_process):
+    out, stats = run_sides(replay_process, actors=1, actor_delay=0.05, learner_delay=0.0, seconds=6.0)
+    assert stats["learner_wait_s"] > 2.0 and out["learner"]["retries"] > 10, (stats, out)
+    # the actor is (almost) never held: at most while the learner takes its first batches
+    assert out["a0"]["held_s"] < 0.5 and stats["actor_hold_s"] < 0.5, (stats, out)
+    assert stats["samples_per_insert"] <= 6.4 + 0.5
+    ids = replay_process.stop_and_count()
+    assert len(ids) == len(set(ids)) == out["a0"]["sent"]

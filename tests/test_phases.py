@@ -1,0 +1,102 @@
+"""Pretraining first, then self-play (paper Algorithm 1): a real ``asrse3 train`` run on loopback.
+
+- with a small ``learner.pretrain_steps``, no self-play transition, episode record or curve point exists
+  from before the learner's first ``selfplay`` weights, and the durable episode records hold every counted
+  episode; continuing the run appends to them (no rewrite, no duplicate across the actor's restart) and the
+  moving-average curve in ``summary.json`` is computed from all of them;
+- ``learner.pretrain_steps: 0`` goes straight to self-play: the first weights (version 1, step 0) are
+  ``selfplay`` weights.
+"""
+
+import json
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import ROOT, run_cli
+
+from common.config import load_config
+from common.episodes import moving_average, read_episodes
+from common.rundir import RunDir
+from common.wire import WireSpec, decode_transition
+from replay.segment_log import SegmentLog
+
+FIRST_SELFPLAY = re.compile(r"first self-play weights: version (\d+) at step (\d+)")
+
+
+@pytest.fixture(scope="module")
+def expert_file(tmp_path_factory):
+    out = tmp_path_factory.mktemp("expert") / "2s.expert"
+    done = run_cli(
+        "expert", "--task", "2s", "--transitions", "64", "--workers", "1", "--seed", "0", "--out", str(out)
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    return out
+
+
+def train(run_dir, expert, pretrain_steps: int, episodes: int, name: str) -> dict:
+    cmd = [
+        sys.executable, "-m", "common.cli", "train", "--config", str(ROOT / "deploy/configs/default.yaml"),
+        "--expert", str(expert), "--actors", "1", "--episodes", str(episodes), "--run-dir", str(run_dir),
+        "--json", "--set", f"run.name={name}", "--set", "model.width=0.125",
+        "--set", f"learner.pretrain_steps={pretrain_steps}", "--set", "learner.weights_every=5",
+        "--set", "learner.batch_size=8", "--set", "replay.min_size=8", "--set", "run.success_window=5",
+        "--set", "learner.checkpoint_seconds=5",
+    ]  # fmt: skip
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=400)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+def first_selfplay(run_dir) -> tuple[int, int]:
+    found = FIRST_SELFPLAY.findall((RunDir(run_dir).log("learner")).read_text())
+    assert found, "the learner never logged its first self-play weights"
+    version, step = found[0]
+    return int(version), int(step)
+
+
+def logged_selfplay_versions(run_dir) -> np.ndarray:
+    cfg = load_config(RunDir(run_dir).config)
+    spec = WireSpec.from_config(cfg)
+    log = SegmentLog(RunDir(run_dir).replay_storage(cfg) / "selfplay")
+    return np.array(
+        [decode_transition(item, spec).policy_version for kind, item in log.replay() if kind == "record"]
+    )
+
+
+@pytest.mark.slow
+def test_selfplay_starts_after_pretraining_and_records_continue(tmp_path, expert_file):
+    run_dir = tmp_path / "run"
+    pretrain = 30
+    first = train(run_dir, expert_file, pretrain, episodes=6, name="ci-phases")
+    version, step = first_selfplay(run_dir)
+    assert step == pretrain
+    rows = read_episodes(RunDir(run_dir).episodes)
+    n1 = len(rows["episode"])
+    assert n1 >= 6, "fewer episode records than the episodes the supervisor counted"
+    assert (rows["policy_version"] >= version).all() and (rows["learner_step"] >= pretrain).all(), rows
+    versions = logged_selfplay_versions(run_dir)
+    assert len(versions) > 0 and (versions >= version).all(), "a self-play transition predates self-play"
+    assert first["curve"][0]["policy_version"] >= version and first["curve"][-1]["episodes"] == n1
+    before = RunDir(run_dir).episodes.read_bytes()
+
+    second = train(run_dir, expert_file, pretrain, episodes=4, name="ci-phases")  # continue the run
+    after = RunDir(run_dir).episodes.read_bytes()
+    assert after.startswith(before) and len(after) > len(before), "records were rewritten, not appended"
+    rows = read_episodes(RunDir(run_dir).episodes)
+    keys = list(zip(rows["actor"], rows["incarnation"], rows["episode"], strict=True))
+    assert len(keys) == len(set(keys)), "an episode was recorded twice"
+    assert set(rows["incarnation"][n1:].tolist()) == {1}, "the continued run's actor is incarnation 1"
+    curve = second["curve"]
+    assert curve[-1]["episodes"] == len(keys) and second["success_window"] == 5
+    assert curve[-1]["success_rate"] == pytest.approx(moving_average(rows["success"], 5)[-1], abs=1e-4)
+
+
+@pytest.mark.slow
+def test_zero_pretrain_steps_goes_straight_to_selfplay(tmp_path, expert_file):
+    run_dir = tmp_path / "run"
+    summary = train(run_dir, expert_file, 0, episodes=3, name="ci-nopretrain")
+    assert first_selfplay(run_dir) == (1, 0)
+    assert summary["episodes"] >= 3 and summary["curve"][0]["policy_version"] >= 1
