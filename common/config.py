@@ -135,7 +135,8 @@ class ReplayConfig:
     min_size: int = 32  # self-play transitions stored before the replay serves self-play batches
     samples_per_insert: float = 6.4  # target samples per inserted transition
     # Allowed deviation from the target ratio, in samples per insert: the learner waits above spi + error,
-    # the actors (with limit_actors) are held below spi − error, so a whole run stays within the band.
+    # the actors (with limit_actors) are held before the ratio can fall below spi − error, so a whole run
+    # stays within the band.
     spi_error: float = 0.5
     limit_actors: bool = True  # two-sided limiter: hold actors back (``flow`` hold/go) when they run ahead
     expert_path: str = ""  # expert dataset file loaded into the expert table at start (--expert)
