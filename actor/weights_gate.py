@@ -2,7 +2,8 @@
 
 Every weights message carries the learner's run identity ``<run name>:<id>`` (``learner.versions``).
 
-- Weights of another run name are refused.
+- Weights that name another run are refused (weights without an identity, from tools and tests, pass this
+  check; the pinning below still applies to them).
 - The identity is pinned with the first weights taken. A broadcast with another identity, or with a version
   more than ``MAX_AHEAD`` above the newest version the learner itself confirmed, is not applied: the actor
   asks the learner (``weights/latest``) instead and applies its answer (``confirm``).
@@ -18,9 +19,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from common.wire import Weights
+from common.wire import Weights, decode_weights
 
 MAX_AHEAD = 16  # versions a broadcast may run ahead of the learner's confirmed version
+CONFIRM_SECONDS = 2.0  # at most one confirmation query per this many seconds (a forged flood costs little)
 APPLY, CONFIRM, REFUSE = "apply", "confirm", "refuse"
 
 
@@ -34,14 +36,26 @@ class WeightsGate:
     confirmed: int = 0  # newest version the learner's weights/latest answered
     refused: dict[str, int] = field(default_factory=dict)
 
+    def _other_run(self, weights: Weights) -> bool:
+        """The weights name another run (weights without an identity, from tools and tests, name none)."""
+        return bool(weights.run) and weights.run.rsplit(":", 1)[0] != self.run_name
+
     def _refuse(self, why: str) -> str:
         self.refused[why] = self.refused.get(why, 0) + 1
         return REFUSE
 
+    def check(self, data: bytes, held: int, answer: bool) -> tuple[str, bool, Weights]:
+        """Decode ``data`` (``WireError`` when it is bad) and decide: (verdict, force, weights); ``answer``: it
+        is the learner's answer to ``weights/latest``, else a broadcast; ``held``: the version held now."""
+        weights = decode_weights(data)
+        if answer:
+            verdict, force = self.answer(weights, held)
+            return verdict, force, weights
+        return self.broadcast(weights), False, weights
+
     def broadcast(self, weights: Weights) -> str:
         """APPLY, CONFIRM (ask ``weights/latest`` first) or REFUSE for a message that came on ``weights``."""
-        name = weights.run.rsplit(":", 1)[0]
-        if name != self.run_name:
+        if self._other_run(weights):
             return self._refuse("other_run")
         if self.identity is not None and weights.run != self.identity:
             return CONFIRM
@@ -53,8 +67,7 @@ class WeightsGate:
     def answer(self, weights: Weights, held: int) -> tuple[str, bool]:
         """(APPLY or REFUSE, force) for the learner's ``weights/latest`` answer; ``force``: apply it even if its
         version is not above ``held`` (the held weights are not the learner's, or the learner's run changed)."""
-        name = weights.run.rsplit(":", 1)[0]
-        if name != self.run_name:
+        if self._other_run(weights):
             return self._refuse("other_run"), False
         new_identity = weights.run != self.identity
         self.identity, self.confirmed = weights.run, weights.version

@@ -47,6 +47,9 @@ def test_gate_refuses_other_runs_and_far_ahead_versions():
     gate = WeightsGate("r")
     assert gate.broadcast(_w("other:aaaa", 1)) == REFUSE
     assert gate.refused == {"other_run": 1}
+    assert gate.broadcast(_w("", 1)) == APPLY  # no identity (a tool): pinned as such
+    assert gate.broadcast(_w("r:real", 1)) == CONFIRM  # the learner's identity differs: ask it
+    gate.identity = None
     assert gate.broadcast(_w("r:real", 1)) == APPLY and gate.identity == "r:real"
     assert gate.broadcast(_w("r:real", MAX_AHEAD)) == APPLY
     assert gate.broadcast(_w("r:real", 2**40)) == CONFIRM  # far ahead: ask the learner first
@@ -118,3 +121,59 @@ def test_a_restarted_learner_never_reuses_a_version(tmp_path):
             query_once(again.runtime.session, again.runtime.keys.weights_latest, None, 10.0)
         )
     assert (served.version, served.run) == (4, identity)
+
+
+def test_actor_weights_client_refuses_forged_and_foreign_weights(port):
+    """A real ``WeightsClient`` over Zenoh: a version 2^40 broadcast is checked with the learner and not
+    applied, another run's weights are refused, a learner restarted in a new run folder is followed."""
+    import time
+
+    from conftest import tiny_config
+
+    from actor.policy import ActorPolicy
+    from actor.service import WeightsClient
+    from common.config import TransportConfig
+    from common.keys import Keys
+    from common.runtime import Stop
+    from common.transport import DataPublisher, open_session
+    from common.wire import encode_weights
+    from learner.agent import Policy
+
+    cfg = tiny_config("run.name=gate")
+    keys, tensors = Keys("gate"), Policy(cfg, device="cpu").weights()
+    learned = ActorPolicy(cfg, threads=None)
+    latest = {"data": encode_weights(1, 1, learned.arch, tensors, run="gate:aaaa")}
+    learner = open_session(TransportConfig(listen=[f"tcp/127.0.0.1:{port}"], shared_memory=False))
+    actor = open_session(TransportConfig(connect=[f"tcp/127.0.0.1:{port}"], shared_memory=False))
+    answer = learner.declare_queryable(
+        keys.weights_latest, lambda q: (q.reply(q.key_expr, latest["data"]), q.drop())
+    )
+    client = WeightsClient(actor, keys, learned, Stop(), "0")
+    pub = DataPublisher(learner, keys.weights)
+    try:
+        assert pub.wait_matched(10)
+
+        def deliver(version: int, run: str) -> bool:
+            pub.put(encode_weights(version, version, learned.arch, tensors, run=run))
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                data = client._sub.take()
+                if data is not None:
+                    return client._apply(data)
+                time.sleep(0.01)
+            raise AssertionError("the broadcast did not arrive")
+
+        assert deliver(1, "gate:aaaa") and learned.version == 1
+        assert (
+            not deliver(2**40, "gate:aaaa") and learned.version == 1
+        )  # checked with the learner: it is at 1
+        assert not deliver(2, "other:aaaa") and client.refused == 1
+        time.sleep(2.1)  # past the confirmation rate limit
+        latest["data"] = encode_weights(1, 1, learned.arch, tensors, run="gate:bbbb")
+        assert deliver(1, "gate:bbbb") and client.gate.identity == "gate:bbbb" and learned.version == 1
+        assert deliver(2, "gate:bbbb") and learned.version == 2
+    finally:
+        client.close()
+        answer.undeclare()
+        actor.close()
+        learner.close()
