@@ -45,7 +45,7 @@ from common.act_wire import (
 )
 from common.config import Config
 from common.keys import Keys, check_chunk
-from common.transport import DataPublisher, LatestSubscriber, QueueSubscriber, declare_alive, query_answer
+from common.transport import DataPublisher, LatestSubscriber, QueueSubscriber, declare_alive, query_once
 from common.wire import Weights, WireError, WireSpec, decode_control, decode_weights, encode_stats
 from learner.agent import Policy
 
@@ -215,7 +215,7 @@ class WeightsFeed:
         while not self._stop.is_set():
             data = self.sub.take()
             if data is None and not self.have_weights.is_set():
-                data = query_answer(self.session, self.keys.weights_latest, None, WEIGHTS_QUERY_TIMEOUT)
+                data = query_once(self.session, self.keys.weights_latest, None, WEIGHTS_QUERY_TIMEOUT)
             if data is not None:
                 self._decode(data)
             self._stop.wait(0.05)

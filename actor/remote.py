@@ -33,7 +33,7 @@ from common.actions import grid_from_config
 from common.config import Config
 from common.keys import Keys, check_chunk
 from common.transition import Observation
-from common.transport import query_answer
+from common.transport import query_once
 from common.wire import WireError, WireSpec
 from learner.agent import ActResult, random_actions
 
@@ -164,7 +164,7 @@ class RemotePolicy:
                 self._wait("no inference server is alive", since, stop)
                 continue
             self.counters["requests"] += 1
-            reply = self._decode(query_answer(self.session, self.keys.act(server), payload, timeout), server)
+            reply = self._decode(query_once(self.session, self.keys.act(server), payload, timeout), server)
             if isinstance(reply, ActReply):
                 return reply
             if reply == "wait":

@@ -31,7 +31,7 @@ from common.act_wire import ErrorReply, ServeReply, decode_serve_reply, encode_s
 from common.config import TransportConfig
 from common.errors import Asrse3Error
 from common.keys import Keys
-from common.transport import open_session, query_answer
+from common.transport import open_session, query_once
 
 DEFAULT_PORT = 7448
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
@@ -70,7 +70,7 @@ class PolicyClient:
         while True:
             # a query sent before the route to the server exists returns at once with no reply: ask again
             left = deadline - time.monotonic()
-            data = query_answer(self.session, self.key, payload, max(left, 0.01))
+            data = query_once(self.session, self.key, payload, max(left, 0.01))
             if data is not None:
                 break
             if time.monotonic() >= deadline:

@@ -10,7 +10,8 @@
 - ``QueueSubscriber`` / ``QueueQueryable``: callbacks only hand the sample (key, bytes) or the query to a
   ``queue.Queue``, so a BLOCK sender is never stalled by a slow consumer (a stalled link closes after 5 s).
 - ``LatestSubscriber``: keeps only the newest sample (RingChannel(1)), for weights.
-- ``query_once(session, key, payload, timeout)``: one ``get``, the first reply's bytes (or error payload).
+- ``query_once(session, key, payload, timeout)``: one ``get``, the first ok reply's bytes (error replies, such
+  as zenoh's own ``Timeout``, are no answer: None).
 - ``request_batch(session, keys, spec, batch_size, phase, timeout)``: ask the replay's ``sample`` queryable;
   returns a ``wire.BatchMessage``, a ``wire.Retry`` (replay not ready, rate limited) or None (no reply).
 """
@@ -227,18 +228,8 @@ class QueueQueryable:
 
 
 def query_once(session: zenoh.Session, key: str, payload: bytes | None, timeout: float) -> bytes | None:
-    """Send one query; the payload of the first reply (ok or error), or None when none came in time."""
-    replies = session.get(key, payload=payload, timeout=timeout)
-    for reply in replies:
-        if reply.ok is not None:
-            return reply.ok.payload.to_bytes()
-        return reply.err.payload.to_bytes()
-    return None
-
-
-def query_answer(session: zenoh.Session, key: str, payload: bytes | None, timeout: float) -> bytes | None:
-    """The payload of the first ok reply, or None: no reply in time, or only error replies (zenoh itself
-    answers a query that timed out with the error payload ``b"Timeout"``, which is no answer)."""
+    """Send one query; the payload of the first ok reply, or None: no reply in time, or only error replies
+    (zenoh itself answers a query that timed out with the error payload ``b"Timeout"``, which is no answer)."""
     for reply in session.get(key, payload=payload, timeout=timeout):
         if reply.ok is not None:
             return reply.ok.payload.to_bytes()

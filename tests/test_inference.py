@@ -178,6 +178,28 @@ def _ask(session, key: str, payload: bytes, spec: WireSpec, timeout: float = 5.0
     raise AssertionError(f"no reply on {key}")
 
 
+def test_query_once_takes_no_error_reply_for_an_answer(hub, port):
+    """zenoh answers a query nobody replied to in time with the error payload ``b"Timeout"``, and a queryable
+    may reply with an error: neither is an answer (a weights or sample decoder would be fed b"Timeout")."""
+    held: list = []
+    silent = hub.session.declare_queryable("asrse3/q/silent", held.append)
+    refusing = hub.session.declare_queryable("asrse3/q/err", lambda q: (q.reply_err(b"no"), q.drop()))
+    answering = hub.session.declare_queryable(
+        "asrse3/q/ok", lambda q: (q.reply(q.key_expr, b"yes"), q.drop())
+    )
+    session = open_session(TransportConfig(connect=[f"tcp/127.0.0.1:{port}"], shared_memory=False))
+    try:
+        deadline = time.monotonic() + 10
+        while query_once(session, "asrse3/q/ok", None, 1.0) != b"yes":  # the routes exist
+            assert time.monotonic() < deadline, "the ok queryable never answered"
+        assert query_once(session, "asrse3/q/silent", None, 0.3) is None and held
+        assert query_once(session, "asrse3/q/err", None, 1.0) is None
+    finally:
+        session.close()
+        for q in (silent, refusing, answering):
+            q.undeclare()
+
+
 def _wait_weights(server: InferenceServer, version: int = 1) -> None:
     deadline = time.monotonic() + 15
     while server.policy.version < version:
