@@ -34,6 +34,7 @@ from common.schema import (
     Field,
     TransitionSchema,
     WireSpec,
+    env_bounds,
     half_if_close,
     in_hand_channels,
 )
@@ -105,13 +106,18 @@ def make_header(
 
 
 def header_spec(header: dict[str, Any]) -> WireSpec:
-    """The spec a header implies: its image sizes; action indices bounded by the replay's int16 store (the
-    header does not record the grid, so readers that know their run pass its ``WireSpec`` instead)."""
+    """The spec a header implies: its image sizes and the bounds its recorded ``env`` config gives (Perlin
+    noise, step budget); action indices bounded by the replay's int16 store (the header does not record the
+    grid, so readers that know their run pass its ``WireSpec`` instead)."""
+    env = header.get("config", {}).get("env", {})
     return WireSpec(
         action_space=header["action_space"],
         heightmap_size=int(header["heightmap_size"]),
         in_hand_channels=int(header["in_hand_channels"]),
         action_sizes=(_INT16_SIZES,) * int(header["action_dims"]),
+        **env_bounds(
+            env.get("perlin_noise", 0.0), env.get("max_steps", 0), env.get("workspace_z", (0, 0))[1]
+        ),
     )
 
 

@@ -252,14 +252,12 @@ class WireSpec:
         the height range by its amplitude, ``env.max_steps`` raises the step budget)."""
         env = cfg.env
         grid = grid_from_config(env)
-        noise = float(env.perlin_noise)
         return cls(
             action_space=grid.action_space,
             heightmap_size=grid.size,
             in_hand_channels=in_hand_channels(grid.action_space),
             action_sizes=tuple(grid.sizes),
-            height_range=(-HEIGHT_MARGIN - noise, max(HEIGHT_CEILING, float(env.workspace_z[1])) + noise),
-            max_step_left=max(LONGEST_EPISODE, int(env.max_steps)),
+            **env_bounds(env.perlin_noise, env.max_steps, env.workspace_z[1]),
         )
 
     @property
@@ -273,6 +271,16 @@ class WireSpec:
     @functools.cached_property
     def schema(self) -> TransitionSchema:
         return TransitionSchema(_base_fields(self) + self.extra_fields)
+
+
+def env_bounds(perlin_noise: float, max_steps: int, workspace_top: float = HEIGHT_CEILING) -> dict[str, Any]:
+    """``height_range`` and ``max_step_left`` of an env config: Perlin noise widens the height range by its
+    amplitude, ``max_steps`` (0: the tasks' own caps) raises the step budget."""
+    noise = float(perlin_noise)
+    return {
+        "height_range": (-HEIGHT_MARGIN - noise, max(HEIGHT_CEILING, float(workspace_top)) + noise),
+        "max_step_left": max(LONGEST_EPISODE, int(max_steps)),
+    }
 
 
 @functools.cache
