@@ -274,73 +274,83 @@ def _tls_capture(hosts: Hosts, out: Path, seconds: float) -> subprocess.Popen:
     return hosts.popen("router", cmd, out.with_suffix(".log"))
 
 
-def test_secure_training_across_hosts(tmp_path, expert_file, monkeypatch):
-    missing = _prerequisites()
-    if missing:
-        if os.environ.get("CI"):
-            pytest.fail(f"several-hosts test cannot run in CI: {missing}")
-        pytest.skip(missing)
+def _make_secrets(tmp_path: Path) -> Path:
     secrets = tmp_path / "secrets"
     subprocess.run(
         [sys.executable, "-m", "common.cli", "certs", "--out", str(secrets), "--actors", "2", "--run", RUN,
          "--router-host", ROUTER_IP, "--listen", f"tls/{ROUTER_IP}:{PORT}"],
         check=True, cwd=ROOT, capture_output=True, timeout=60,
     )  # fmt: skip
+    return secrets
+
+
+def _start_roles(hosts: Hosts, tmp_path: Path, secrets: Path, expert: Path, procs: list) -> zenoh.Session:
+    """Router on ``router``, replay + learner on ``learn``, actor i on ``act<i>``; the operator's session."""
     config = _write_config(tmp_path, secrets)
     py = [sys.executable, "-m", "common.cli"]
 
     def role(user: str, *args: str) -> list[str]:
         return [*py, *args, "--config", str(config), "--set", f"transport.security.user={user}"]
 
+    router = [*py, "router", "--zenoh-config", str(secrets / "router.json5")]
+    procs.append(hosts.popen("router", router, tmp_path / "router.log"))
+    operator = _wait_for_router(secrets, procs[-1])
+    procs.append(
+        hosts.popen("learn", role("replay", "replay", "--expert", str(expert)), tmp_path / "replay.log")
+    )
+    learner = role("learner", "learner", "--run-dir", str(tmp_path / "runs" / RUN))
+    procs.append(hosts.popen("learn", learner, tmp_path / "learner.log"))
+    for i in (0, 1):
+        actor = role(f"actor-{i}", "actor", "--id", str(i), "--incarnation", "0")
+        procs.append(hosts.popen(f"act{i}", actor, tmp_path / f"actor{i}.log"))
+    return operator
+
+
+def _check_training_survives_the_attack(picture: Picture, secrets: Path) -> None:
+    """Actors play on advancing weights; actor-0's credential changes nothing; training goes on."""
+
+    def actor_versions() -> list[float]:
+        return [picture.get(f"actor/{i}", "policy_version") for i in (0, 1)]
+
+    ready = lambda: min(actor_versions()) >= 2 and picture.episodes() >= 2  # noqa: E731
+    picture.wait("actors playing on learned weights", ready, 100)
+    before = {"learner": picture.get("learner/0", "version"), "episodes": picture.episodes()}
+    reached = _attack_with_actor_credentials(secrets)
+    assert reached["sample_queries"] == 0, "the learner's sample queries reached actor-0's fake queryable"
+    learner_version = picture.get("learner/0", "version")
+    assert before["learner"] <= learner_version < 10**6, "the learner's version was disturbed"
+    assert max(actor_versions()) < 10**6, f"an actor loaded the poisoned weights: {actor_versions()}"
+    picture.wait("training going on after the attack", lambda: picture.episodes() > before["episodes"], 60)
+    picture.wait("the actors loading newer weights", lambda: min(actor_versions()) > learner_version, 60)
+
+
+def _check_capture(path: Path) -> None:
+    """TLS on every role's connection, no key expression in clear; only the plain-TCP probe is not TLS."""
+    seen = json.loads(path.read_text())
+    assert seen["packets"] > 100 and len(seen["flows"]) >= 8, seen
+    assert seen["clear"] == 0, "a key expression of the run appeared in clear on the wire"
+    to_router = {k.split(">")[0]: v for k, v in seen["flows"].items() if k.endswith(f">{ROUTER_IP}:{PORT}")}
+    roles = {k: v for k, v in to_router.items() if not k.startswith(f"{OPERATOR_IP}:")}
+    assert len(roles) >= 4 and all(v.startswith("1603") for v in roles.values()), roles  # TLS handshake
+    not_tls = [k for k, v in to_router.items() if not v.startswith("1603")]
+    assert len(not_tls) == 1, f"only the test's plain-TCP attempt is not TLS: {not_tls}"
+
+
+def test_secure_training_across_hosts(tmp_path, expert_file, monkeypatch):
+    missing = _prerequisites()
+    if missing:
+        if os.environ.get("CI"):
+            pytest.fail(f"several-hosts test cannot run in CI: {missing}")
+        pytest.skip(missing)
+    secrets = _make_secrets(tmp_path)
     procs: list[subprocess.Popen] = []
     with Hosts() as hosts:
         try:
-            capture = _tls_capture(hosts, tmp_path / "capture.json", 60)
-            procs.append(capture)
+            procs.append(_tls_capture(hosts, tmp_path / "capture.json", 60))
             time.sleep(0.5)
-            router = [*py, "router", "--zenoh-config", str(secrets / "router.json5")]
-            procs.append(hosts.popen("router", router, tmp_path / "router.log"))
-            operator = _wait_for_router(secrets, procs[-1])
-            procs.append(
-                hosts.popen(
-                    "learn", role("replay", "replay", "--expert", str(expert_file)), tmp_path / "replay.log"
-                )
-            )
-            learner = role("learner", "learner", "--run-dir", str(tmp_path / "runs" / RUN))
-            procs.append(hosts.popen("learn", learner, tmp_path / "learner.log"))
-            for i in (0, 1):
-                actor = role(f"actor-{i}", "actor", "--id", str(i), "--incarnation", "0")
-                procs.append(hosts.popen(f"act{i}", actor, tmp_path / f"actor{i}.log"))
+            operator = _start_roles(hosts, tmp_path, secrets, expert_file, procs)
             _assert_refused(secrets, monkeypatch)
-            picture = Picture(operator)
-
-            def actors_on_weights() -> bool:
-                return all(picture.get(f"actor/{i}", "policy_version") >= 2 for i in (0, 1))
-
-            picture.wait(
-                "actors playing on learned weights",
-                lambda: actors_on_weights() and picture.episodes() >= 2,
-                100,
-            )
-            before = {"learner": picture.get("learner/0", "version"), "episodes": picture.episodes()}
-            reached = _attack_with_actor_credentials(secrets)
-            assert reached["sample_queries"] == 0, (
-                "the learner's sample queries reached actor-0's fake queryable"
-            )
-            learner_version = picture.get("learner/0", "version")
-            assert before["learner"] <= learner_version < 10**6, "the learner's version was disturbed"
-            for i in (0, 1):
-                assert picture.get(f"actor/{i}", "policy_version") < 10**6, (
-                    f"actor {i} loaded the poisoned weights"
-                )
-            picture.wait(
-                "training going on after the attack", lambda: picture.episodes() > before["episodes"], 60
-            )
-            picture.wait(
-                "the actors loading newer weights",
-                lambda: min(picture.get(f"actor/{i}", "policy_version") for i in (0, 1)) > learner_version,
-                60,
-            )
+            _check_training_survives_the_attack(Picture(operator), secrets)
             assert all(p.poll() is None for p in procs[1:]), "a role exited during the run"
             operator.close()
         finally:
@@ -353,13 +363,4 @@ def test_secure_training_across_hosts(tmp_path, expert_file, monkeypatch):
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait(timeout=10)
-    seen = json.loads((tmp_path / "capture.json").read_text())
-    assert seen["packets"] > 100 and len(seen["flows"]) >= 8, seen
-    assert seen["clear"] == 0, "a key expression of the run appeared in clear on the wire"
-    to_router = {k.split(">")[0]: v for k, v in seen["flows"].items() if k.endswith(f">{ROUTER_IP}:{PORT}")}
-    roles = {k: v for k, v in to_router.items() if not k.startswith(f"{OPERATOR_IP}:")}
-    assert len(roles) >= 4 and all(v.startswith("1603") for v in roles.values()), (
-        roles
-    )  # TLS handshake record
-    not_tls = [k for k, v in to_router.items() if not v.startswith("1603")]
-    assert len(not_tls) == 1, f"only the test's plain-TCP attempt is not TLS: {not_tls}"
+    _check_capture(tmp_path / "capture.json")
