@@ -495,6 +495,9 @@ def encode_batch(
 ) -> bytes:
     """The ``batch`` message of the ``schema``'s arrays of ``batch`` (images under the float16 policy)."""
     schema = schema or default_schema()
+    unknown = sorted(set(batch.names) - set(schema.batch_names))
+    if unknown:
+        raise ValueError(f"encode_batch: arrays {unknown} are not in the schema (pass the run's spec.schema)")
     arrays = {name: _encode_rows(schema.field(name), batch.arrays[name]) for name in schema.batch_names}
     arrays |= {
         "ids": pack_array(np.asarray(ids, dtype=np.int64)),

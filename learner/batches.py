@@ -8,7 +8,7 @@
   answers *retry* (not enough data yet, or its samples-per-insert limiter), the thread waits as told.
 - ``Prefetcher``: runs ``produce(k)`` for k = start, start+1, … on one thread into a bounded queue; ``get``
   hands the batches out in order.
-- ``batch_arrays``: a batch checked against the run's schema (names, shapes, bounds) and cast to its dtypes
+- ``batch_arrays``: a batch checked against the run's schema (names, shapes) and cast to its dtypes
   (float32 images): the arrays the learner turns into its input tensors.
 """
 
@@ -116,14 +116,16 @@ def gather(data: TransitionBatch, idx: np.ndarray) -> TransitionBatch:
 
 def batch_arrays(batch: TransitionBatch, schema: TransitionSchema) -> dict[str, np.ndarray]:
     """The schema's arrays of ``batch`` in its dtypes (float32 images), by batch name; ``ValueError`` naming
-    ``batch.<name>`` when one is missing, misshapen or out of bounds (no refused value reaches a gradient)."""
+    ``batch.<name>`` when one is missing or misshapen. Values are not checked again here, on the training
+    thread: every source checks the schema's bounds where data enters (the wire decoder for replay batches,
+    the dataset reader for expert data)."""
     rows = len(batch)
     for name in schema.batch_names:
         if name not in batch.arrays:
             raise ValueError(f"batch.{name} is missing")
-        problem = schema.array_problem(name, np.asarray(batch.arrays[name]), rows)
-        if problem:
-            raise ValueError(f"batch.{name}: {problem}")
+        want = schema.batch_shape(name, rows)
+        if np.shape(batch.arrays[name]) != want:
+            raise ValueError(f"batch.{name}: shape {np.shape(batch.arrays[name])}, expected {want}")
     return schema.cast(batch.arrays)
 
 

@@ -93,12 +93,8 @@ def test_an_extra_field_round_trips_through_wire_table_batch_dataset_and_tensors
     assert np.array_equal(batch.force[:, 0], [0, 1, 2, 3]) and batch.depth.dtype == np.float16
     assert np.array_equal(batch.depth[1:], batch.next_depth[:-1])
     # wire: batch message
-    reply = decode_batch(
-        encode_batch(
-            batch, ids=ids, table=np.ones(4), policy_version=np.zeros(4), phase="selfplay", schema=SPEC.schema
-        ),
-        SPEC,
-    )
+    meta = dict(ids=ids, table=np.ones(4), policy_version=np.zeros(4), phase="selfplay")
+    reply = decode_batch(encode_batch(batch, **meta, schema=SPEC.schema), SPEC)
     assert np.array_equal(reply.batch.force, batch.force) and reply.batch.next_depth.dtype == np.float32
     # dataset: written and read back with the same schema
     header = make_header("2s", "xyt", {}, {})
@@ -107,12 +103,16 @@ def test_an_extra_field_round_trips_through_wire_table_batch_dataset_and_tensors
     _, back = read_dataset(tmp_path / "x.expert", SPEC)
     assert np.array_equal(back.force, reply.batch.force)
     assert np.abs(back.depth - reply.batch.depth).max() < FLOAT16_TOLERANCE
-    # learner: the batch tensors include the new field, checked against its bounds
+    # learner: the batch tensors include the new field (its bounds were checked where the data entered)
     tensors = {k: torch.from_numpy(v) for k, v in batch_arrays(back, SPEC.schema).items()}
     assert tensors["force"].shape == (4, 2) and tensors["next_depth"].dtype == torch.float32
-    back.force[0, 0] = 99.0
-    with pytest.raises(ValueError, match=r"batch.force: field 'force' = 99.0 is outside"):
-        batch_arrays(back, SPEC.schema)
+    with pytest.raises(ValueError, match=r"batch.force is missing"):
+        batch_arrays(TransitionBatch(**{n: a for n, a in back.arrays.items() if n != "force"}), SPEC.schema)
+    reply.batch.force[0, 0] = 99.0
+    with pytest.raises(WireError, match=r"field 'force' = 99.0 is outside"):
+        decode_batch(encode_batch(reply.batch, **meta, schema=SPEC.schema), SPEC)
+    with pytest.raises(ValueError, match=r"arrays \['depth', 'force', 'next_depth'\] are not in the schema"):
+        encode_batch(reply.batch, **meta)
 
 
 def test_stack_uses_the_schema_dtypes():
