@@ -9,7 +9,8 @@ in the router namespace links them. A short real training run (tiny 2s config) t
 - an actor's credential cannot publish weights (a version 2^40 copy of the real weights), control
   (``stop``) or answer ``sample``: the learner and actors keep their versions and the run goes on;
 - the traffic is TLS: every connection to the router starts with a TLS handshake record and no
-  key expression of the run appears in clear on the wire (raw packet capture on the router's bridge).
+  key expression of the run appears in clear on the wire (raw packet capture on the router's bridge);
+- no password appears in any role's log.
 
 Needs root and iproute2 (``ip netns``); CI (``CI=true``) fails instead of skipping when they are missing.
 """
@@ -364,3 +365,7 @@ def test_secure_training_across_hosts(tmp_path, expert_file, monkeypatch):
                     p.kill()
                     p.wait(timeout=10)
     _check_capture(tmp_path / "capture.json")
+    passwords = [f.read_text().strip() for f in secrets.glob("*.password")]
+    for log in tmp_path.glob("*.log"):
+        text = log.read_text(errors="replace")
+        assert not any(pw in text for pw in passwords), f"a password appears in {log.name}"

@@ -234,9 +234,12 @@ def router(secrets_dir):
     session.close()
 
 
-def test_open_session_in_the_secure_profile(router):
+def test_open_session_in_the_secure_profile(router, caplog):
+    import logging
+
     from common.transport import open_session
 
+    caplog.set_level(logging.DEBUG)
     out, port = router
     over = [
         "transport.mode=client",
@@ -245,6 +248,7 @@ def test_open_session_in_the_secure_profile(router):
     ]
     cfg = load_config(None, [*over, f"transport.security.dir={out}", "transport.security.user=learner"])
     open_session(cfg.transport).close()
+    assert (out / "learner.password").read_text().strip() not in caplog.text
     cfg.transport.security.user = "actor-9"  # no such user: its files are missing
     with pytest.raises(SecurityError, match="actor-9.password"):
         open_session(cfg.transport)
