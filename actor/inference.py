@@ -180,8 +180,8 @@ class BatchedPolicy:
         return True
 
     def act(self, requests: list[ActRequest]) -> tuple[np.ndarray, list[np.ndarray]]:
-        """Greedy actions (B, n) and Q-values of a batch of requests in one forward pass."""
-        # The action mask (agent.action_mask: objects) will come with the requests' observations here.
+        """Greedy actions (B, n) and Q-values of a batch of requests in one forward pass, under the run's
+        ``agent.action_mask`` (the chain masks q1 from each request's heightmap, as the local actor's does)."""
         result = self.policy.act([r.obs for r in requests])
         return result.actions, result.q_values
 

@@ -7,7 +7,8 @@ kinds:
   ``obs`` {heightmap, in_hand, holding} as in a transition but always float32 (the server acts on exactly
   the actor's observation), ``q_values`` (bool: send the Q-maps back).
 - ``act_reply``: ``request``, ``server``, ``action`` (n,) int64 grid indices, ``policy_version``, ``batch``
-  (how many requests shared the forward pass) and, when asked, ``q_values`` (q1 (S, S), q2.. (N_l,)) float32.
+  (how many requests shared the forward pass) and, when asked, ``q_values`` (q1 (S, S), q2.. (N_l,)) float32,
+  −inf on the pixels ``agent.action_mask`` rules out.
 - ``serve_request`` (robot → ``serve/<name>/act``): ``request``, ``heightmap`` (S, S) metres above the
   workspace floor, rows = x, columns = y; ``holding`` (bool); ``in_hand`` (C, 24, 24), required while holding
   (zeros are used when the hand is empty and it is left out).
@@ -126,6 +127,14 @@ def _actions(item: Any, name: str, spec: WireSpec) -> np.ndarray:
     return arr
 
 
+def _q_values(item: Any, name: str) -> np.ndarray:
+    """A Q-map or Q-vector: finite, or −inf where ``agent.action_mask`` rules the action out (common.masks)."""
+    arr = unpack_array(item, name, ("<f4",), finite=False)
+    if np.isnan(arr).any() or np.isposinf(arr).any():
+        raise WireError(f"field '{name}': holds NaN or +inf values (only masked actions may be -inf)")
+    return arr
+
+
 # -- act request / reply (remote actors ↔ inference server) -----------------------------------------------
 @dataclass
 class ActRequest:
@@ -212,7 +221,7 @@ def decode_act_reply(data: bytes, spec: WireSpec) -> ActReply | ErrorReply:
     if qs is not None:
         if not isinstance(qs, list):
             raise WireError("field 'q_values' must be a list of arrays")
-        qs = [unpack_array(q, f"q_values[{i}]", ("<f4",)) for i, q in enumerate(qs)]
+        qs = [_q_values(q, f"q_values[{i}]") for i, q in enumerate(qs)]
     version, batch = _field(msg, "policy_version", int), _field(msg, "batch", int)
     if version < 0 or batch < 1:
         raise WireError(f"fields 'policy_version' ({version}) and 'batch' ({batch}) must be >= 0 and >= 1")

@@ -29,9 +29,11 @@ from common.act_wire import (
     ErrorReply,
     decode_act_reply,
     decode_act_request,
+    encode_act_reply,
     encode_act_request,
 )
 from common.config import Config, TransportConfig
+from common.masks import action_mask
 from common.transition import Observation, in_hand_channels
 from common.transport import open_session, query_once
 from common.wire import VERSION, WireSpec, encode_weights, pack_array
@@ -58,8 +60,14 @@ def _weights(cfg: Config, version: int = 1, seed: int = 0) -> bytes:
 
 @pytest.mark.parametrize("space", ["xyt", "6dof"])
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_batched_chain_returns_exactly_the_local_actions(space, precision):
-    cfg = tiny_config(f"env.action_space={space}", f"learner.precision={precision}", "inference.device=cpu")
+@pytest.mark.parametrize("mask", ["none", "objects"])
+def test_batched_chain_returns_exactly_the_local_actions(space, precision, mask):
+    cfg = tiny_config(
+        f"env.action_space={space}",
+        f"learner.precision={precision}",
+        f"agent.action_mask={mask}",
+        "inference.device=cpu",
+    )
     message = _weights(cfg)
     local = ActorPolicy(cfg, threads=None)
     local.apply(message)
@@ -74,6 +82,24 @@ def test_batched_chain_returns_exactly_the_local_actions(space, precision):
     np.testing.assert_array_equal(actions, expected)  # every level: pixel, θ (and z, φ, ψ)
     assert len(qs) == (2 if space == "xyt" else 5) and qs[0].shape == (12, 90, 90)
     assert len({tuple(a) for a in actions}) > 1  # the observations really differ
+    allowed = action_mask(np.stack([o.heightmap for o in obs]), cfg.agent)
+    if mask == "objects":
+        assert allowed[np.arange(12), actions[:, 0], actions[:, 1]].all()  # only above an object
+        assert np.isneginf(qs[0][~allowed]).all() and np.isfinite(qs[0][allowed]).all()
+    # the Q-maps travel to a remote actor (Rerun) as they are, −inf on masked pixels included
+    spec = WireSpec.from_config(cfg)
+    reply = decode_act_reply(encode_act_reply(3, "0", actions[0], 1, 12, [q[0] for q in qs]), spec)
+    for got, want in zip(reply.q_values, qs, strict=True):
+        np.testing.assert_array_equal(got, want[0])
+
+
+def test_act_reply_refuses_nan_and_positive_infinite_q_values():
+    spec = WireSpec.from_config(tiny_config())
+    for bad in (np.nan, np.inf):
+        q1 = np.zeros((90, 90), np.float32)
+        q1[3, 4] = bad
+        with pytest.raises(ValueError, match=r"q_values\[0\]"):
+            decode_act_reply(encode_act_reply(1, "0", np.zeros(3, np.int64), 1, 1, [q1, np.zeros(8)]), spec)
 
 
 def test_pretraining_weights_are_held_but_not_served():

@@ -21,11 +21,12 @@ from conftest import ROOT, block_scene, run_cli, tiny_config
 from actor.evaluate import evaluate
 from actor.policy import ActorPolicy
 from actor.serve import PolicyServer, heuristic_height
-from common.act_wire import encode_serve_request
+from common.act_wire import decode_serve_reply, encode_serve_request
 from common.client import PolicyClient, PolicyError, in_hand_image
 from common.config import TransportConfig
 from common.geometry import heightmap_from_points, rotated_crop
-from common.transition import Observation
+from common.masks import action_mask
+from common.transition import Observation, in_hand_channels
 from common.transport import open_session
 from learner.agent import Agent
 from learner.checkpoint import save_checkpoint
@@ -149,6 +150,30 @@ def test_client_gets_grid_action_pose_q_and_checkpoint_identity(served, checkpoi
     place = client.act(hm, holding=True, in_hand=in_hand)
     assert place.primitive == "place"
     np.testing.assert_array_equal(place.action, local.act(Observation(hm, in_hand, True)).actions[0])
+
+
+@pytest.mark.parametrize("space", ["xyt", "6dof"])
+def test_the_policy_server_applies_the_checkpoints_action_mask(tmp_path, space):
+    """A checkpoint trained with ``agent.action_mask: objects`` is served masked: every reply equals the local
+    masked chain and lies above an object, where the unmasked chain would choose off the objects."""
+    sets = ("env.task=2s", "run.name=serve-test", f"env.action_space={space}")
+    cfg = tiny_config(*sets, "agent.action_mask=objects")
+    torch.manual_seed({"xyt": 2, "6dof": 5}[space])  # weights whose unmasked chain leaves the objects here
+    ckpt = save_checkpoint(tmp_path / "masked.ckpt", cfg, Agent(cfg).state_dict(), {"step": 1, "version": 1})
+    server = PolicyServer(ckpt)
+    local, unmasked = ActorPolicy(cfg, threads=None), ActorPolicy(tiny_config(*sets), threads=None)
+    for policy in (local, unmasked):
+        policy.load_state(server.policy.policy.weights(), version=1)
+    off = 0
+    for hm in block_scene(np.random.default_rng(4), 12, blocks=1, noise=0.009):  # noise below the mask height
+        reply = decode_serve_reply(server.answer(encode_serve_request(1, hm)))
+        obs = Observation(hm, np.zeros((in_hand_channels(space), 24, 24), np.float32), False)
+        np.testing.assert_array_equal(reply.action, local.act(obs).actions[0])
+        allowed = action_mask(hm[None], cfg.agent)[0]
+        assert allowed[reply.action[0], reply.action[1]]
+        px, py = unmasked.act(obs).actions[0][:2]
+        off += not allowed[px, py]
+    assert off > 0, "the scenes do not tell the masked chain from the unmasked one"
 
 
 def test_malformed_requests_get_error_replies_and_the_server_carries_on(served):
