@@ -23,6 +23,37 @@ from common.rundir import RunDir
 from common.wire import WireSpec, decode_transition
 from replay.segment_log import SegmentLog
 
+
+def test_progress_and_status_show_the_phase_and_the_limiter():
+    from common.statkeys import learner_phase
+    from common.status import render
+
+    assert learner_phase({"phase": "pretrain", "step": 120, "pretrain_steps": 300}) == "pretrain 120/300"
+    assert learner_phase({"phase": "selfplay", "step": 400, "pretrain_steps": 300}) == "selfplay"
+    assert learner_phase({}) == "-"
+    picture = {
+        "alive": ["actor/0", "learner/0", "replay/0"],
+        "episodes": [],
+        "latest": {
+            "learner/0": {"step": 120, "phase": "pretrain", "pretrain_steps": 300, "version": 5},
+            "actor/0": {"waiting": "pretrain", "learner_step": 100},
+            "replay/0": {
+                "sizes": {"expert": 64, "selfplay": 0},
+                "samples_per_insert": 6.1,
+                "spi_band": [5.9, 6.9],
+                "flow": "hold",
+                "learner_wait_s": 3.0,
+                "actor_hold_s": 12.0,
+                "episodes": 7,
+            },
+        },
+    }
+    text = render(picture)
+    assert "phase pretrain 120/300" in text
+    assert "waiting for the learner's self-play weights: 0" in text
+    assert "samples/insert 6.10 (band 5.90-6.90)  actors hold" in text and "actors held 12 s" in text
+
+
 FIRST_SELFPLAY = re.compile(r"first self-play weights: version (\d+) at step (\d+)")
 
 

@@ -118,10 +118,12 @@ def test_roles_die_with_a_killed_supervisor(tmp_path, expert_file):
 
 def test_rerun_in_the_same_folder_continues_the_run(tmp_path, expert_file):
     run_dir = tmp_path / "run"
-    # self-play starts after pretraining: a short one, so that both runs add self-play data
+    # self-play starts after pretraining (a short one here), and each run stops after 3 self-play episodes, so
+    # both runs add self-play data however slowly the roles start on a busy machine
     cmd = [
         sys.executable, "-m", "common.cli", "train", "--config", str(ROOT / "deploy/configs/default.yaml"),
-        "--expert", str(expert_file), "--actors", "1", "--minutes", "0.4", "--run-dir", str(run_dir), "--json",
+        "--expert", str(expert_file), "--actors", "1", "--episodes", "3", "--minutes", "3", "--run-dir",
+        str(run_dir), "--json",
         "--set", "run.name=ci-rerun", "--set", "model.width=0.125", "--set", "learner.batch_size=8",
         "--set", "learner.checkpoint_seconds=5", "--set", "learner.pretrain_steps=6",
     ]  # fmt: skip
