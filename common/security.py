@@ -66,6 +66,7 @@ def grants(user: str) -> Grants:
             sub=[f"acks/{ident}", "flow", "flow/**", "weights", "control"],
             query=["weights/latest", "act", "act/**"],
             token=[f"alive/actor/{ident}"],
+            watch=["alive/inference/*"],  # remote mode picks a live inference server (actor.remote.ServerSet)
         )
     table = {
         "replay": Grants(

@@ -326,3 +326,39 @@ def test_acl_stops_what_the_table_forbids(router):
     finally:
         for session in s.values():
             session.close()
+
+
+def test_remote_actors_find_and_query_inference_servers_and_nothing_else(router):
+    """Central inference in the secure profile: an actor sees the inference servers' liveliness tokens (the
+    ``actor.remote.ServerSet`` it picks a server from) and its ``act`` query is answered by the ``inference``
+    user; another actor cannot answer ``act`` nor pose as a server, and the inference user cannot publish
+    weights."""
+    from actor.remote import ServerSet
+    from common.keys import Keys
+
+    out, port = router
+    p = f"asrse3/{RUN}"
+    s = {u: _client(out, port, u) for u in ("inference", "actor-0", "actor-1")}
+    got: list[bytes] = []
+    try:
+        s["inference"].declare_queryable(f"{p}/act/0", lambda q: (q.reply(q.key_expr, b"action"), q.drop()))
+        s["actor-1"].declare_queryable(f"{p}/act/evil", lambda q: (q.reply(q.key_expr, b"FAKE"), q.drop()))
+        s["actor-0"].declare_subscriber(f"{p}/weights", lambda x: got.append(x.payload.to_bytes()))
+        tokens = [s["inference"].liveliness().declare_token(f"{p}/alive/inference/0")]
+        tokens.append(s["actor-1"].liveliness().declare_token(f"{p}/alive/inference/evil"))
+        servers = ServerSet(s["actor-0"], Keys(RUN))
+        time.sleep(1.0)
+        s["inference"].put(f"{p}/weights", b"poison")
+        time.sleep(0.5)
+
+        def answers(key: str) -> list[bytes]:
+            return [r.ok.payload.to_bytes() for r in s["actor-0"].get(key, timeout=2.0) if r.ok is not None]
+
+        assert servers.alive == ["0"]
+        assert answers(f"{p}/act/0") == [b"action"]
+        assert answers(f"{p}/act/evil") == []
+        assert got == []
+        servers.close()
+    finally:
+        for session in s.values():
+            session.close()
