@@ -1,6 +1,6 @@
 """Secure-profile overhead: ingest rate and weight-broadcast latency, open vs secure profile, in one run.
 
-    python bench/secure_overhead.py [--seconds 8] [--publishers 2] [--repeats 20] [--rounds 2]
+    python bench/secure_overhead.py [--seconds 8] [--publishers 2] [--repeats 20] [--rounds 2] [--profiles ...]
 
 Both profiles use the same topology on loopback: a Zenoh router process, ``asrse3 replay`` as its client,
 ``--publishers`` synthetic actor processes (``TransitionSender``, 5-step episodes as fast as acks allow) and
@@ -9,13 +9,15 @@ this process as the learner, publishing compact-model weight messages that a sub
 TCP without authentication; the secure one is what ``asrse3 certs`` sets up: TLS only, mutual TLS,
 user/password per role and the default-deny ACL at the router. Shared memory is off in both (a secure
 deployment turns it off; across hosts it does not apply). Profiles alternate for ``--rounds`` rounds so that
-load from other processes on the machine hits both alike. Reports transitions/s ingested (durable, acked)
+load from other processes on the machine hits both alike. ``--profiles open secure tls-no-acl`` adds a
+diagnostic profile (TLS and authentication, no access-control policy) that splits the overhead. Reports transitions/s ingested (durable, acked)
 and p50 / p95 publish → taken latency of weights, and writes bench/out/secure_overhead.json.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing as mp
 import subprocess
 import sys
@@ -100,12 +102,16 @@ def _start(cmd: list[str], log: Path) -> subprocess.Popen:
 
 
 def _profiles(tmp: Path, publishers: int) -> dict[str, dict]:
-    open_port, tls_port = free_port(), free_port()
+    open_port, tls_port, noacl_port = free_port(), free_port(), free_port()
     secrets = tmp / "secrets"
     cmd = [sys.executable, "-m", "common.cli", "certs", "--out", str(secrets), "--actors", str(publishers)]
     subprocess.run(
         [*cmd, "--run", RUN, "--listen", f"tls/127.0.0.1:{tls_port}"], check=True, capture_output=True
     )
+    conf = json.loads((secrets / "router.json5").read_text().split("\n", 1)[1])
+    conf["access_control"]["enabled"] = False
+    conf["listen"]["endpoints"] = [f"tls/127.0.0.1:{noacl_port}"]
+    (secrets / "router-noacl.json5").write_text(json.dumps(conf))
     return {
         "open": {
             "secure": False,
@@ -118,6 +124,13 @@ def _profiles(tmp: Path, publishers: int) -> dict[str, dict]:
             "dir": str(secrets),
             "endpoint": f"tls/localhost:{tls_port}",
             "router": ["router", "--zenoh-config", str(secrets / "router.json5")],
+        },
+        # diagnostic: TLS and authentication without the access-control policy, to split the overhead
+        "tls-no-acl": {
+            "secure": True,
+            "dir": str(secrets),
+            "endpoint": f"tls/localhost:{noacl_port}",
+            "router": ["router", "--zenoh-config", str(secrets / "router-noacl.json5")],
         },
     }
 
@@ -178,6 +191,7 @@ def _broadcast(profile: dict, session, repeats: int) -> list[float]:  # noqa: AN
     cfg = load_config(None, ["learner.device=cpu", f"run.name={RUN}"])
     policy = Policy(cfg, device="cpu")
     data = [encode_weights(v, v, policy.arch, policy.weights()) for v in range(1, repeats + 1)]
+    print(f"weights message: {len(data[0]) / 1e6:.2f} MB", flush=True)
     ctx = mp.get_context("spawn")
     ready, out = ctx.Event(), ctx.Queue()
     proc = ctx.Process(target=_weights_taker, args=(profile, repeats, ready, out))
@@ -229,11 +243,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=8.0, help="ingest measurement per round")
     ap.add_argument("--publishers", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=20, help="weight messages per round")
-    ap.add_argument("--rounds", type=int, default=2, help="open/secure alternations")
+    ap.add_argument("--rounds", type=int, default=2, help="alternations of the profiles")
+    ap.add_argument(
+        "--profiles", nargs="+", default=["open", "secure"], choices=("open", "secure", "tls-no-acl")
+    )
     args = ap.parse_args(argv)
     info = print_machine()
     tmp = Path(tempfile.mkdtemp(prefix="asrse3-secure-bench-"))
-    profiles = _profiles(tmp, args.publishers)
+    profiles = {k: v for k, v in _profiles(tmp, args.publishers).items() if k in args.profiles}
     rows = []
     for r in range(args.rounds):
         for name, profile in profiles.items():
@@ -247,16 +264,17 @@ def main(argv: list[str] | None = None) -> int:
             )
     summary = {}
     for name in profiles:
-        mine = [x for x in rows if x["profile"].startswith(name)]
+        mine = [x for x in rows if x["profile"][: -len(str(x["round"]))] == name]
         summary[name] = {
             "ingested_per_s": float(np.mean([x["ingested_per_s"] for x in mine])),
             "weights_ms_p50": float(np.mean([x["weights_ms_p50"] for x in mine if x["weights_ms_p50"]])),
         }
-    ingest = summary["secure"]["ingested_per_s"] / summary["open"]["ingested_per_s"] - 1
-    latency = summary["secure"]["weights_ms_p50"] / summary["open"]["weights_ms_p50"] - 1
-    print(
-        f"secure vs open: ingest {ingest * 100:+.1f} %, weights p50 latency {latency * 100:+.1f} % (goal: within 15 %)"
-    )
+    for name in [n for n in summary if n != "open" and "open" in summary]:
+        ingest = summary[name]["ingested_per_s"] / summary["open"]["ingested_per_s"] - 1
+        latency = summary[name]["weights_ms_p50"] / summary["open"]["weights_ms_p50"] - 1
+        print(
+            f"{name} vs open: ingest {ingest * 100:+.1f} %, weights p50 latency {latency * 100:+.1f} % (goal: 15 %)"
+        )
     write_json("secure_overhead.json", {"rows": rows, "summary": summary, "args": vars(args)}, info)
     return 0
 
