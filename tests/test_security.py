@@ -291,6 +291,9 @@ def test_acl_stops_what_the_table_forbids(router):
         s["operator"].declare_subscriber(f"{p}/stats/**", lambda x: got["op_stats"].append(str(x.key_expr)))
         s["replay"].declare_queryable(f"{p}/sample", lambda q: (q.reply(q.key_expr, b"real batch"), q.drop()))
         s["actor-1"].declare_queryable(f"{p}/sample", lambda q: (q.reply(q.key_expr, b"FAKE"), q.drop()))
+        s["actor-1"].declare_queryable(
+            f"{p}/weights/latest", lambda q: (q.reply(q.key_expr, b"FAKE"), q.drop())
+        )
         s["learner"].declare_queryable(
             f"{p}/weights/latest", lambda q: (q.reply(q.key_expr, b"w1"), q.drop())
         )
