@@ -48,7 +48,7 @@ def actor_mode(cfg: Config, steps: int, every: int, out: Path | None, seed: int)
     policy.load_state(policy.chain.weights(), version=1)
     env = make(cfg.env.task, cfg.env.action_space, seed=seed, config=cfg.env)
     times = np.zeros((steps, 3))
-    obs, episode, length = env.reset(), 0, 0
+    obs, episode, length, recorder_s = env.reset(), 0, 0, 0.0
     start = time.perf_counter()
     for k in range(steps):
         t0 = time.perf_counter()
@@ -62,9 +62,11 @@ def actor_mode(cfg: Config, steps: int, every: int, out: Path | None, seed: int)
             viz.log_step(obs.heightmap, obs.in_hand, [q[0] for q in result.q_values], action)
         if done and on:
             viz.log_episode(bool(info.get("success")), length)
+            t3 = time.perf_counter()
             stats = {"success": bool(info.get("success")), "length": length, "reward": float(reward),
                      "policy_version": 1, "episode": episode, "steps_per_s": 10.0}  # fmt: skip
             recorder.on_stats("actor", "0", time.time(), stats)
+            recorder_s += time.perf_counter() - t3
         times[k] = (t1 - t0, t2 - t1, time.perf_counter() - t2)
         obs = next_obs
         if done:
@@ -87,6 +89,7 @@ def actor_mode(cfg: Config, steps: int, every: int, out: Path | None, seed: int)
         "act_ms": float(times[:, 0].mean() * 1e3),
         "env_ms": float(times[:, 1].mean() * 1e3),
         "log_ms": float(times[:, 2].mean() * 1e3),
+        "recorder_ms": recorder_s / steps * 1e3,  # of log_ms: the metrics recorder (a supervisor's cost)
     }
 
 
@@ -141,7 +144,7 @@ def _print(r: dict, base: dict) -> None:
     r["overhead"] = r["step_ms_mean"] / base["step_ms_mean"] - 1.0
     print(
         f"{r['role']:>7} {r['mode']:>28}: {r['steps_per_s']:7.2f} steps/s  step {r['step_ms_mean']:7.1f} ms  "
-        f"log {r['log_ms']:.2f} ms  overhead {100 * r['overhead']:+.1f} %",
+        f"log {r['log_ms']:.2f} ms (recorder {r.get('recorder_ms', 0.0):.2f})  overhead {100 * r['overhead']:+.1f} %",
         flush=True,
     )
 
@@ -183,10 +186,13 @@ def main(argv: list[str] | None = None) -> int:
         on = [r for r in rows if r["role"] == role and r["mode"] != "off"]
         paired = sum(r["step_ms_mean"] for r in on) / sum(r["step_ms_mean"] for r in off) - 1.0
         share = sum(r["log_ms"] for r in on) / sum(r["step_ms_mean"] - r["log_ms"] for r in on)
-        summary[role] = {"paired": paired, "log_share": share}
+        viz_only = sum(r["log_ms"] - r.get("recorder_ms", 0.0) for r in on) / sum(
+            r["step_ms_mean"] - r["log_ms"] for r in on
+        )
+        summary[role] = {"paired": paired, "log_share": share, "viz_share": viz_only}
         print(
             f"{role}: step time {100 * paired:+.1f} % with logging (off/on pairs); time in the logging calls "
-            f"{100 * share:.2f} % of the rest of the step",
+            f"{100 * share:.2f} % of the rest of the step ({100 * viz_only:.2f} % without the metrics recorder)",
             flush=True,
         )
     setting = {"task": args.task, "model": f"{args.size} width {args.width}", "viz.every": args.every}
