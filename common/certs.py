@@ -26,7 +26,7 @@ import os
 import secrets
 from pathlib import Path
 
-from common.security import ROLE_USERS, actor_user, router_config_json5
+from common.security import ROLE_USERS, SecurityError, actor_user, router_config_json5
 
 VALID_DAYS = 825
 
@@ -132,7 +132,10 @@ def certs_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--listen", default="tls/0.0.0.0:7447", help="the router's TLS listen endpoint")
     args = parser.parse_args(argv)
     ids = args.actor_ids if args.actor_ids is not None else [str(i) for i in range(args.actors)]
-    users = [*ROLE_USERS, *(actor_user(i) for i in ids)]
+    try:
+        users = [*ROLE_USERS, *(actor_user(i) for i in ids)]
+    except ValueError as exc:
+        raise SecurityError(f"--actor-ids: {exc}") from None
     make_certs(args.out, users, args.router_host or ["localhost", "127.0.0.1"])
     make_passwords(args.out, users)
     text = router_config_json5(args.out.resolve(), args.run, ids, args.listen)
