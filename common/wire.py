@@ -110,9 +110,13 @@ def _pack(msg: dict[str, Any], compressed: bool) -> bytes:
     return compression.compress(data, level=1) if compressed else data
 
 
-def _unpack(
+def unpack_message(
     data: bytes | bytearray | memoryview, kind: str | tuple[str, ...], max_bytes: int = MAX_MESSAGE_BYTES
 ) -> dict[str, Any]:
+    """The msgpack map of a message of ``kind`` (one kind or several) and schema ``VERSION``, at most
+    ``max_bytes`` (before and after decompression, zstd framing as ``common.compression`` writes it);
+    ``WireError`` says what is wrong. Public for every message module (``common.flow``, ``common.act_wire``),
+    which then check their own bodies."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise WireError(f"a message must be bytes, got {type(data).__name__}")
     if len(data) > max_bytes:
@@ -145,14 +149,14 @@ def _only(msg: dict[str, Any], allowed: tuple[str, ...], where: str = "") -> Non
 
 
 def _unpack_kind(data: bytes, kind: str) -> dict[str, Any]:
-    msg = _unpack(data, kind, MAX_BYTES.get(kind, MAX_MESSAGE_BYTES))
+    msg = unpack_message(data, kind, MAX_BYTES.get(kind, MAX_MESSAGE_BYTES))
     _only(msg, _ENVELOPE + KEYS[kind])
     return msg
 
 
 def peek_kind(data: bytes) -> str:
     """The ``kind`` of a message without validating its body (for routing by kind)."""
-    return _unpack(data, ("transition", *KEYS))["kind"]
+    return unpack_message(data, ("transition", *KEYS))["kind"]
 
 
 # -- field checks -----------------------------------------------------------------------------------------
@@ -398,7 +402,7 @@ def decode_transition(data: bytes, spec: WireSpec, keep_half: bool = False) -> T
     """Decode and validate; images are float32 unless ``keep_half`` leaves float16 ones as read-only float16
     (the replay stores float16 anyway and skips two conversions per image)."""
     schema = spec.schema
-    msg = _unpack(data, "transition", transition_max_bytes(spec))
+    msg = unpack_message(data, "transition", transition_max_bytes(spec))
     _only(msg, _transition_keys(schema))
     obs = _unpack_obs(msg, "obs", schema, keep_half)
     next_obs = _unpack_obs(msg, "next_obs", schema, keep_half)
@@ -572,7 +576,7 @@ def _retry_map(msg: dict[str, Any]) -> Retry:
 
 def decode_sample_reply(data: bytes, spec: WireSpec) -> BatchMessage | Retry:
     """The reply to a sample request: a batch, or a retry-later notice."""
-    msg = _unpack(data, ("batch", "retry"))
+    msg = unpack_message(data, ("batch", "retry"))
     _only(msg, _ENVELOPE + KEYS[msg["kind"]])
     return _decode_batch_map(msg, spec) if msg["kind"] == "batch" else _retry_map(msg)
 
