@@ -28,7 +28,7 @@ import zenoh
 
 from common.keys import Keys
 from common.transport import DataPublisher
-from common.wire import VERSION, WireError
+from common.wire import VERSION, WireError, unpack_message
 
 log = logging.getLogger(__name__)
 
@@ -70,18 +70,7 @@ def _field(msg: dict[str, Any], name: str, types: tuple[type, ...]) -> Any:
 
 def decode_flow(data: bytes) -> Flow:
     """Decode and validate a flow message; ``WireError`` names the field that is wrong."""
-    if len(data) > MAX_FLOW_BYTES:
-        raise WireError(f"flow message of {len(data)} bytes exceeds {MAX_FLOW_BYTES}")
-    try:
-        msg = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
-    except Exception as exc:  # msgpack raises several unrelated types on garbage
-        raise WireError(f"not a msgpack message: {type(exc).__name__}: {exc}") from exc
-    if not isinstance(msg, dict):
-        raise WireError(f"flow message must be a msgpack map, got {type(msg).__name__}")
-    if msg.get("v") != VERSION or msg.get("kind") != "flow":
-        raise WireError(
-            f"not a flow message of schema {VERSION}: v={msg.get('v')!r}, kind={msg.get('kind')!r}"
-        )
+    msg = unpack_message(data, "flow", MAX_FLOW_BYTES)
     state = _field(msg, "state", (str,))
     if state not in STATES:
         raise WireError(f"flow field 'state': {state!r} is not one of {', '.join(STATES)}")
