@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from test_replay_service import SPEC, Replay, check_batch, finish, start_publishers, synthetic
 
 from common import wire
+from common.flow import decode_flow
 from common.transport import DataPublisher
 from common.wire import WireError, decode_transition, encode_transition
 from replay.admission import Admission
@@ -116,6 +117,7 @@ DECODERS = [
     wire.decode_stats,
     wire.decode_control,
     wire.peek_kind,
+    decode_flow,
 ]
 SEEDS = [
     _valid(3),
