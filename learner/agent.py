@@ -380,3 +380,21 @@ class Agent(Policy):
         for opt, s in zip(self.optimizers, state["optimizers"], strict=True):
             opt.load_state_dict(copy.deepcopy(s))  # torch would alias same-device moment tensors
         self.step = int(state["step"])
+
+
+def make_policy(cfg: Config, device: str | None = None, precision: str | None = None) -> Policy:
+    """The acting networks of ``agent.algorithm``: the greedy chain, or DDPG's actor (learner/ddpg.py)."""
+    if cfg.agent.algorithm == "ddpg":
+        from learner.ddpg import DDPGPolicy  # imports this module
+
+        return DDPGPolicy(cfg, device, precision)  # type: ignore[return-value]
+    return Policy(cfg, device, precision)
+
+
+def make_agent(cfg: Config, device: str | None = None, precision: str | None = None) -> Agent:
+    """The trainable agent of ``agent.algorithm``: the Q learners, or DDPG (learner/ddpg.py)."""
+    if cfg.agent.algorithm == "ddpg":
+        from learner.ddpg import DDPGAgent  # imports this module
+
+        return DDPGAgent(cfg, device, precision)  # type: ignore[return-value]
+    return Agent(cfg, device, precision)

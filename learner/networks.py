@@ -71,6 +71,10 @@ def net_spec(cfg: Config) -> NetSpec:
 
 def arch_hash(cfg: Config) -> str:
     """A stable 16-hex-digit hash of the network config (architecture, size, width, action space, C_h)."""
+    if cfg.agent.algorithm == "ddpg":
+        from learner.ddpg import ddpg_arch  # the DDPG baseline has its own networks
+
+        return ddpg_arch(cfg)
     blob = json.dumps(asdict(net_spec(cfg)), sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
 

@@ -19,7 +19,7 @@ from common.dataset import DatasetError
 from common.errors import UsageError
 from common.progress import Progress
 from common.transition import TransitionBatch
-from learner.agent import Agent
+from learner.agent import Agent, make_agent
 from learner.batches import ExpertBatches, Prefetcher, load_expert
 from learner.checkpoint import CheckpointError, load_checkpoint, restore_rng, save_checkpoint
 from learner.training import Trainer, configure_torch
@@ -92,7 +92,7 @@ def pretrain(
         raise UsageError(f"--steps must be >= 0, got {steps}")
     configure_torch(cfg)
     header, data = _load_dataset(cfg, expert)
-    agent, out = Agent(cfg), Path(out)
+    agent, out = make_agent(cfg), Path(out)
     dataset_id = {"expert_rows": len(data), "expert_task": header["task"]}
     if resume:
         _resume(agent, out, cfg, expert, len(data))

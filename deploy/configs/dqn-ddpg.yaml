@@ -1,0 +1,25 @@
+# The DDPG baseline of the paper's DQN comparison (Section 5.1, Fig. 5; appendix C; learner/ddpg.py):
+# ResNet-34 actor and critic over the heightmap, a small CNN over the in-hand image, continuous x, y, θ
+# scaled to the workspace (executed at the nearest pixel and θ bin), g selecting the pick or place output.
+# Trained through the same replay, actors and weights as the DQN runs; explores with Gaussian noise
+# (agent.ddpg_noise) and the same ε schedule; no demonstrations; actions only above existing objects.
+run:
+  name: dqn-ddpg
+env:
+  task: 2s
+  action_space: xyt
+model:
+  size: paper
+agent:
+  algorithm: ddpg
+  action_mask: objects
+  ddpg_noise: 0.1
+learner:
+  pretrain_steps: 0
+replay:
+  expert_fraction: 0.0
+actor:
+  count: 5
+  epsilon_start: 0.5
+  epsilon_end: 0.0
+  epsilon_episodes: 20000

@@ -1,0 +1,141 @@
+"""The DDPG baseline (learner/ddpg.py): network shapes (the paper's ResNet-34 and the compact variant), the
+continuous ↔ grid scaling, the config refusals, and a learning smoke test on real 2s transitions."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+from conftest import tiny_config
+
+from actor.env.env import make
+from actor.policy import ActorPolicy
+from common.config import ConfigError, load_config
+from common.masks import object_pixels
+from common.transition import Transition, TransitionBatch
+from learner.agent import make_agent, random_actions
+from learner.ddpg import BasicBlock, DDPGAgent, DDPGNets, DDPGPolicy, snap_to_mask, to_grid, to_unit
+from learner.networks import arch_hash, parameter_count
+
+pytestmark = pytest.mark.usefixtures("keep_torch_threads")
+
+
+def _ddpg(*overrides: str):
+    return tiny_config("agent.algorithm=ddpg", *overrides)
+
+
+def test_paper_networks_are_resnet34_actor_and_critic_with_pick_and_place_heads():
+    cfg = load_config(None, ["agent.algorithm=ddpg", "model.size=paper", "learner.device=cpu"])
+    nets = DDPGNets(cfg)
+    for net in (nets.actor, nets.critic):
+        blocks = [m for m in net.scene.stages if isinstance(m, BasicBlock)]
+        assert len(blocks) == 16  # 3 + 4 + 6 + 3: ResNet-34's basic blocks (+ the stem = 33 conv layers + FC)
+        assert [blocks[i].conv2.out_channels for i in (0, 3, 7, 13)] == [64, 128, 256, 512]
+        assert net.scene.features == 512 and net.hand.features == 64 * 9
+        assert 21.2e6 < parameter_count(net.scene) < 21.4e6  # torchvision's resnet34 convs: 21.28 M
+    assert nets.actor.fc[-1].out_features == 6  # two 3-vectors (x, y, θ): pick and place
+    assert nets.critic.fc[-1].out_features == 2 and nets.critic.action[0].in_features == 3
+
+
+def test_compact_shapes_head_selection_and_range():
+    cfg = _ddpg("model.width=0.25")
+    torch.manual_seed(0)
+    nets = DDPGNets(cfg)
+    b = 5
+    hm = torch.rand(b, 90, 90) * 0.05
+    ih = torch.rand(b, 1, 24, 24) * 0.03
+    g = torch.tensor([0, 1, 0, 1, 1])
+    a = nets.actor(hm, ih, g)
+    assert a.shape == (b, 3) and bool((a.abs() <= 1).all())
+    both = torch.tanh(nets.actor.fc(torch.cat([nets.actor.scene(hm), nets.actor.hand(ih)], 1))).view(b, 2, 3)
+    torch.testing.assert_close(a, both[torch.arange(b), g])  # g selects the pick or place vector
+    q = nets.critic(hm, ih, g, a)
+    assert q.shape == (b,)
+    assert not torch.allclose(q, nets.critic(hm, ih, 1 - g, a))
+
+
+def test_scaling_to_the_workspace_and_the_mask():
+    grid = make_config_grid()
+    idx = np.array([[0, 0, 0], [89, 89, 7], [45, 10, 3]])
+    unit = to_unit(torch.from_numpy(idx), grid).numpy()
+    assert unit.min() >= -1 and unit.max() <= 1
+    np.testing.assert_array_equal(to_grid(unit, grid), idx)
+    np.testing.assert_array_equal(to_grid(np.array([[-5.0, 5.0, 0.0]]), grid), [[0, 89, 4]])
+    allowed = np.zeros((1, 90, 90), bool)
+    allowed[0, 60:63, 20:22] = True
+    assert tuple(snap_to_mask(np.array([[0, 0, 2]]), allowed)[0]) == (60, 20, 2)
+    assert tuple(snap_to_mask(np.array([[61, 21, 5]]), allowed)[0]) == (61, 21, 5)
+
+
+def make_config_grid():
+    from common.actions import grid_from_config
+
+    return grid_from_config(_ddpg().env)
+
+
+def test_ddpg_is_refused_outside_xyt_and_with_fcn():
+    for bad in ("env.action_space=6dof", "model.architecture=fcn"):
+        with pytest.raises(ConfigError, match="ddpg is the x-y-θ baseline"):
+            load_config(None, ["agent.algorithm=ddpg", bad])
+
+
+def test_dispatch_weights_and_actor_policy():
+    cfg = _ddpg("agent.action_mask=objects")
+    agent = make_agent(cfg)
+    assert isinstance(agent, DDPGAgent) and arch_hash(cfg) == agent.arch != arch_hash(tiny_config())
+    actor = ActorPolicy(cfg, threads=None)
+    assert isinstance(actor.chain, DDPGPolicy)
+    actor.load_state(agent.weights(), version=1)
+    env = make("2s", "xyt", seed=0)
+    try:
+        obs = env.reset()
+    finally:
+        env.close()
+    res = actor.act(obs)
+    assert object_pixels(obs.heightmap[None], 0.01, 4)[0][res.actions[0, 0], res.actions[0, 1]]
+    noisy = actor.act(obs, 0.0, np.random.default_rng(0))
+    assert noisy.actions.shape == (1, 3) and not noisy.explored.any()
+    with pytest.raises(ValueError, match="do not fit"):
+        actor.chain.load_weights({"actor.nope": np.zeros(1)})
+
+
+def _real_transitions(cfg, steps: int, seed: int) -> list[Transition]:
+    """Real 2s transitions of masked random play (picks and places on objects; some stacks succeed)."""
+    env = make("2s", "xyt", seed=seed)
+    rng, out = np.random.default_rng(seed), []
+    try:
+        obs = env.reset()
+        for _ in range(steps):
+            action = random_actions(obs.heightmap[None], env.grid, rng, cfg.agent)[0]
+            nxt, reward, done, _ = env.step(action)
+            out.append(Transition(obs, action, reward, done, nxt, env.max_steps - env.steps, False))
+            obs = env.reset() if done else nxt
+    finally:
+        env.close()
+    return out
+
+
+@pytest.mark.slow
+def test_learning_smoke_on_real_2s_transitions():
+    """100 updates on a fixed buffer of real 2s transitions: the critic's TD loss falls and the
+    trained actor beats the initial one under the trained critic (Q(s, μ(s)) on held-out real states)."""
+    cfg = _ddpg("agent.action_mask=objects", "learner.lr=1e-3", "learner.precision=fp32")
+    torch.manual_seed(0)
+    torch.set_num_threads(1)  # the fixture restores it; several test processes share the cores
+    data = _real_transitions(cfg, 120, seed=3)
+    assert any(t.reward > 0 for t in data)  # some random stacks succeed: there is signal to learn
+    train, held = TransitionBatch.stack(data[:96]), TransitionBatch.stack(data[96:])
+    agent = DDPGAgent(cfg)
+    hm, ih, g = (torch.from_numpy(getattr(held, k)) for k in ("heightmap", "in_hand", "holding"))
+    initial = copy.deepcopy(agent.nets.actor)
+    rng = np.random.default_rng(0)
+    losses = [
+        agent.update(train.index(rng.integers(0, len(train), 16)))["loss_td/critic"] for _ in range(100)
+    ]
+    assert np.mean(losses[-20:]) < 0.75 * np.mean(losses[:20]), (losses[:5], losses[-5:])
+    with torch.no_grad():  # the trained critic judges the initial and the trained actor on held-out states
+        q_initial = agent.nets.critic(hm, ih, g, initial(hm, ih, g)).mean()
+        q_trained = agent.nets.critic(hm, ih, g, agent.nets.actor(hm, ih, g)).mean()
+    assert q_trained > q_initial
