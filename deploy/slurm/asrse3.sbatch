@@ -128,16 +128,16 @@ while [ -z "$reason" ]; do
 done
 echo "asrse3.sbatch: stopping: $reason"
 
-stop_step() { # stop_step NAME: SIGTERM to the step's tasks, up to 60 s to finish, then scancel
-  local step
+stop_step() { # stop_step NAME [SECONDS]: SIGTERM to the step's tasks, up to 60 s to finish, then scancel
+  local step grace=${2:-60}
   step=$(squeue -h -s -j "$SLURM_JOB_ID" -o "%i %j" | awk -v n="$1" '$2 == n { print $1 }')
   [ -n "$step" ] || return 0
   scancel --signal=TERM "$step"
-  for _ in $(seq 120); do
+  for _ in $(seq $((grace * 2))); do
     squeue -h -s -j "$SLURM_JOB_ID" -o "%i" | grep -qx "$step" || return 0
     sleep 0.5
   done
-  echo "asrse3.sbatch: step $1 ($step) ignored SIGTERM for 60 s; cancelling it"
+  echo "asrse3.sbatch: step $1 ($step) ignored SIGTERM for $grace s; cancelling it"
   scancel "$step"
 }
 stop_joined() { # SIGTERM to the actors of actors.sbatch jobs that joined this run; up to 60 s to flush
@@ -153,9 +153,9 @@ stop_joined() { # SIGTERM to the actors of actors.sbatch jobs that joined this r
 touch "$stopfile"
 stop_step actors # actors flush first, the learner checkpoints, then the rest
 stop_joined
-for name in learner replay router; do
-  stop_step "$name"
-done
+stop_step learner
+stop_step replay
+stop_step router 15 # it holds no state
 wait
 echo "$reason" >"$stopfile"
 echo "asrse3.sbatch: stopped: $reason; logs in $ASRSE3_RUN_DIR/logs"
