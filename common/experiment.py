@@ -26,6 +26,7 @@ import json
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -121,14 +122,15 @@ def load_experiment(name_or_path: str) -> Experiment:
         raise ConfigError(f"experiment '{path}': missing or malformed key {exc}") from exc
 
 
-def plan(exp: Experiment, scale: float = 1.0, root: Path = Path(".")) -> list[Run]:
-    """Every run of ``exp`` at ``scale``, each with its effective overrides (checked by ``load_config``)."""
+def plan(exp: Experiment, scale: float = 1.0, root: Path = Path("."), extra: Sequence[str] = ()) -> list[Run]:
+    """Every run of ``exp`` at ``scale``, each with its effective overrides (checked by ``load_config``);
+    ``extra`` overrides come last, for every run (e.g. a CPU recipe: ``model.size=compact``)."""
     if not 0 < scale <= 1:
         raise ConfigError(f"--scale must lie in (0, 1], got {scale}")
     runs = []
     for task in exp.tasks:
         for alg in exp.algorithms:
-            base = load_config(root / alg.config, list(alg.overrides))
+            base = load_config(root / alg.config, [*alg.overrides, *extra])
             pretrain = exp.pretrain_steps if alg.pretrain_steps is None else alg.pretrain_steps
             expert = (
                 _scaled(exp.expert_transitions, scale, 200)
@@ -142,6 +144,7 @@ def plan(exp: Experiment, scale: float = 1.0, root: Path = Path(".")) -> list[Ru
                 f"model.width={max(base.model.width * scale, exp.min_width)}",
                 f"actor.epsilon_episodes={_scaled(base.actor.epsilon_episodes, scale)}",
                 f"run.success_window={_scaled(exp.window, scale)}",
+                *extra,
             ]
             for seed in exp.seeds:
                 name = f"{exp.name}-{task}-{alg.name}-s{seed}"
@@ -174,14 +177,20 @@ def _last_json(text: str) -> dict[str, Any]:
 
 
 def _call(cmd: list[str], log: Path) -> str:
-    """Run a CLI step, its output appended to ``log``; a failure names the step and the log."""
+    """Run a CLI step with its output streamed into ``log`` (follow it with ``tail -f``); returns the output.
+    A failure names the step and the log."""
     log.parent.mkdir(parents=True, exist_ok=True)
-    done = subprocess.run(cmd, capture_output=True, text=True)
     with log.open("a") as f:
-        f.write(f"$ {' '.join(cmd)}\n{done.stdout}{done.stderr}\n")
-    if done.returncode != 0:
-        raise RuntimeError(f"'{' '.join(cmd[3:5])}' failed (exit {done.returncode}); see {log}")
-    return done.stdout
+        f.write(f"$ {' '.join(cmd)}\n")
+        f.flush()
+        start = f.tell()
+        code = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
+    with log.open() as f:
+        f.seek(start)
+        output = f.read()
+    if code != 0:
+        raise RuntimeError(f"'{' '.join(cmd[3:5])}' failed (exit {code}); see {log}")
+    return output
 
 
 def expert_file(run: Run, out: Path, cfg_path: str) -> Path:
@@ -316,6 +325,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--minutes", type=float, default=0.0, help="wall-time cap of each training run (0: none)")
     p.add_argument("--actors", type=int, default=0, help="actor processes per run (default: the config's)")
     p.add_argument("--out", help="output folder (default runs/experiments/NAME)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override for every run, repeatable (after the experiment's own)",
+    )
     p.add_argument("--plan", action="store_true", help="print the runs and their overrides, run nothing")
     return p
 
@@ -351,7 +368,7 @@ def report(exp: Experiment, runs: list[Run], results: list[dict[str, Any]], out:
 def experiment_main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     exp = _select(load_experiment(args.name), args)
-    runs = plan(exp, args.scale)
+    runs = plan(exp, args.scale, extra=args.overrides)
     out = Path(args.out or f"runs/experiments/{exp.name}")
     if args.plan:
         for run in runs:
