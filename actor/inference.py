@@ -13,9 +13,11 @@ SEED RL's split: actors send observations, this process holds the networks and a
 - Every reply carries the policy version that chose it and the batch size; Q-maps only when asked.
   A malformed request gets an ``error`` reply (``bad_request``) and costs no other request its answer;
   before the first ``selfplay``-phase weights every request gets ``no_weights`` (actors wait and ask again).
-- Weights come like an actor's: the newest broadcast on ``weights`` (RingChannel(1)), ``weights/latest``
-  until the first arrives. A background thread receives and decodes them; the serving loop swaps them in
-  between two batches, never during a forward pass.
+- Weights come as to an actor, through its ``WeightsClient`` and weights gate (``actor.weights_gate``): the
+  newest broadcast on ``weights`` (RingChannel(1)), ``weights/latest`` until self-play weights are held;
+  another run's weights are refused, and a broadcast far ahead of the learner's confirmed version or with
+  another run identity is checked with the learner first. A background thread receives, decodes and gates
+  them; the serving loop swaps them in between two batches, never during a forward pass.
 - Presence: the liveliness token ``alive/inference/<id>``, which remote actors watch to pick a server and
   to fail over. Stats on ``stats/inference/<id>`` every ``STATS_SECONDS``: requests, batches, batching factor
   (requests per forward pass), wait and service latency p50/p99, weights version.
@@ -35,7 +37,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from actor.policy import ArchitectureMismatch
+from actor.policy import ActorPolicy, ArchitectureMismatch
+from actor.service import WEIGHTS_QUERY_TIMEOUT, WeightsClient
 from common.act_wire import (
     ActRequest,
     decode_act_request,
@@ -45,14 +48,13 @@ from common.act_wire import (
 )
 from common.config import Config
 from common.keys import Keys, check_chunk
-from common.transport import DataPublisher, LatestSubscriber, QueueSubscriber, declare_alive, query_once
-from common.wire import Weights, WireError, WireSpec, decode_control, decode_weights, encode_stats
-from learner.agent import Policy
+from common.runtime import Stop
+from common.transport import DataPublisher, QueueSubscriber, declare_alive
+from common.wire import Weights, WireError, WireSpec, decode_control, encode_stats
 
 log = logging.getLogger("asrse3.inference")
 
 STATS_SECONDS = 2.0
-WEIGHTS_QUERY_TIMEOUT = 2.0
 POLL_SECONDS = 0.1
 LATENCY_WINDOW = 4096
 
@@ -143,92 +145,91 @@ class BatchQueue:
         return batch, (time.monotonic() - first.arrived) * 1e3
 
 
-class BatchedPolicy:
-    """The learner's greedy chain on the server's device, with the newest weights it was given."""
+class BatchedPolicy(ActorPolicy):
+    """The actor's greedy chain and weights rule (``actor.policy.ActorPolicy``) on the server's device
+    (``inference.device``), acting on a batch of requests in one forward pass."""
 
     def __init__(self, cfg: Config, device: str | None = None) -> None:
-        self.policy = Policy(cfg, device=device or cfg.inference.device)
-        self.policy.nets.eval().requires_grad_(False)
-        self.version = 0
-        self.step = 0
-        self.phase = ""  # the learner's phase of the weights held ("pretrain" / "selfplay"; "" before any)
-
-    @property
-    def arch(self) -> str:
-        return self.policy.arch
+        super().__init__(cfg, threads=None, device=device or cfg.inference.device)
 
     @property
     def ready(self) -> bool:
         """Self-play weights are held: actors may act with them (pretraining snapshots are not served)."""
-        return self.version > 0 and self.phase == "selfplay"
+        return self.has_weights and self.phase == "selfplay"
 
-    def apply(self, weights: Weights) -> bool:
-        """Load decoded weights when they are newer; ``ArchitectureMismatch`` for foreign ones."""
+    def act_batch(self, requests: list[ActRequest]) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Greedy actions (B, n) and Q-values of a batch of requests in one forward pass, under the run's
+        ``agent.action_mask`` (the chain masks q1 from each request's heightmap, as the local actor's does)."""
+        result = self.chain.act([r.obs for r in requests])
+        return result.actions, result.q_values
+
+
+class StagedWeights:
+    """What the feed thread's ``WeightsClient`` applies: decoded weights the actor's gate let through
+    (``actor.weights_gate``), held for the serving loop, which loads them between two batches."""
+
+    def __init__(self, arch: str) -> None:
+        self.arch = arch
+        self.version = self.step = 0
+        self.phase = ""
+        self._lock = threading.Lock()
+        self._staged: tuple[Weights, bool] | None = None
+
+    @property
+    def has_weights(self) -> bool:
+        return self.version > 0
+
+    def apply_weights(self, weights: Weights, force: bool = False) -> bool:
+        """Stage ``weights`` when newer than the staged ones, or ``force`` (the learner's own answer)."""
         if weights.arch != self.arch:
             raise ArchitectureMismatch(
                 f"weights (version {weights.version}) are for architecture {weights.arch!r}, this inference "
                 f"server's networks are {self.arch!r}: run it with the learner's model and env config"
             )
-        if weights.version <= self.version:
+        if weights.version <= self.version and not force:
             return False
-        tensors = {k: torch.from_numpy(np.array(v)) for k, v in weights.tensors.items()}
-        try:
-            self.policy.load_weights(tensors)
-        except ValueError as exc:
-            raise ArchitectureMismatch(str(exc)) from exc
+        with self._lock:
+            staged_force = self._staged is not None and self._staged[1]
+            self._staged = (weights, force or staged_force)
         self.version, self.step, self.phase = weights.version, weights.step, weights.phase
         return True
 
-    def act(self, requests: list[ActRequest]) -> tuple[np.ndarray, list[np.ndarray]]:
-        """Greedy actions (B, n) and Q-values of a batch of requests in one forward pass, under the run's
-        ``agent.action_mask`` (the chain masks q1 from each request's heightmap, as the local actor's does)."""
-        result = self.policy.act([r.obs for r in requests])
-        return result.actions, result.q_values
+    def take(self) -> tuple[Weights, bool] | None:
+        """The newest staged weights and whether they must replace the held ones whatever their version."""
+        with self._lock:
+            staged, self._staged = self._staged, None
+        return staged
 
 
 class WeightsFeed:
-    """Receives and decodes weights off the serving thread; ``take`` hands over the newest decoded ones."""
+    """Receives, decodes and gates weights off the serving thread, as an actor does (``actor.service
+    .WeightsClient``: ``weights/latest`` until self-play weights are held, then the newest broadcast; another
+    run's weights are refused, a broadcast far ahead of the learner's confirmed version is checked with the
+    learner first); ``take`` hands over the newest ones."""
 
-    def __init__(self, session: Any, keys: Keys) -> None:
-        self.session, self.keys = session, keys
-        self.sub = LatestSubscriber(session, keys.weights)
-        self.have_weights = threading.Event()
-        self.bad = 0
-        self._lock = threading.Lock()
-        self._newest: Weights | None = None
-        self._stop = threading.Event()
+    def __init__(self, session: Any, keys: Keys, arch: str, name: str) -> None:
+        self.staged = StagedWeights(arch)
+        self._stop = Stop()
+        self.client = WeightsClient(session, keys, self.staged, self._stop, name)  # type: ignore[arg-type]
         self._thread = threading.Thread(target=self._run, name="inference-weights", daemon=True)
         self._thread.start()
 
-    def _decode(self, data: bytes) -> None:
-        try:
-            weights = decode_weights(data)
-        except WireError as exc:
-            self.bad += 1
-            log.error("inference: dropped a bad weights message: %s", exc)
-            return
-        with self._lock:
-            if self._newest is None or weights.version > self._newest.version:
-                self._newest = weights
+    @property
+    def refused(self) -> int:
+        return self.client.refused
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            data = self.sub.take()
-            if data is None and not self.have_weights.is_set():
-                data = query_once(self.session, self.keys.weights_latest, None, WEIGHTS_QUERY_TIMEOUT)
-            if data is not None:
-                self._decode(data)
+            self.client.update(wait=not self.client.ready)
             self._stop.wait(0.05)
 
-    def take(self) -> Weights | None:
-        with self._lock:
-            weights, self._newest = self._newest, None
-        return weights
+    def take(self) -> tuple[Weights, bool] | None:
+        return self.staged.take()
 
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=WEIGHTS_QUERY_TIMEOUT + 1.0)
-        self.sub.close()
+        self.client.close()
 
 
 class InferenceServer:
@@ -242,6 +243,7 @@ class InferenceServer:
         self.queue = BatchQueue(cfg.inference.max_batch, cfg.inference.max_wait_ms / 1e3)
         self.counters = ServerCounters()
         self.ready = threading.Event()  # set once the queryable and the token are declared
+        self.feed: WeightsFeed | None = None  # while ``run`` serves
 
     def serve(self, batch: list[Pending], wait_ms: float = 0.0) -> None:
         """Answer one closed batch: refusals first, then one forward pass for the well-formed requests."""
@@ -262,7 +264,7 @@ class InferenceServer:
             for item, req in good:
                 self._reply(item.query, encode_error(req.request, "no_weights", why))
             return
-        actions, qs = self.policy.act([req for _, req in good])
+        actions, qs = self.policy.act_batch([req for _, req in good])
         version, size, done = self.policy.version, len(good), []
         self.counters.record_batch(size, wait_ms)
         for i, (item, req) in enumerate(good):
@@ -277,13 +279,13 @@ class InferenceServer:
         query.drop()
 
     def _apply_weights(self, feed: WeightsFeed) -> None:
-        weights = feed.take()
-        if weights is None:
+        staged = feed.take()
+        if staged is None:
             return
+        weights, force = staged
         try:
-            if self.policy.apply(weights):
+            if self.policy.apply_weights(weights, force):
                 self.counters.weights_applied += 1
-                feed.have_weights.set()
                 log.debug("inference %s: weights version %d", self.id, weights.version)
         except ArchitectureMismatch as exc:
             self.counters.bad_weights += 1
@@ -295,7 +297,7 @@ class InferenceServer:
         token = declare_alive(session, self.keys, "inference", self.id)
         control = QueueSubscriber(session, self.keys.control)
         stats = DataPublisher(session, self.keys.stats("inference", self.id), block=False)
-        feed = WeightsFeed(session, self.keys)
+        feed = self.feed = WeightsFeed(session, self.keys, self.policy.arch, f"inference/{self.id}")
         self.ready.set()
         next_stats = time.monotonic() + STATS_SECONDS
         try:
@@ -318,8 +320,9 @@ class InferenceServer:
 
     def stats(self) -> dict[str, Any]:
         return self.counters.summary() | {
+            "weights_refused": self.feed.refused if self.feed is not None else 0,  # decoder or gate said no
             "policy_version": self.policy.version,
-            "device": str(self.policy.policy.device),
+            "device": str(self.policy.chain.device),
         }
 
     def _handle_control(self, control: QueueSubscriber, stop: threading.Event) -> None:
@@ -374,7 +377,7 @@ def inference_main(argv: list[str] | None = None) -> int:
         "inference %s serving %s on %s (max_batch %d, max_wait %.1f ms)",
         server.id,
         server.keys.act(server.id),
-        server.policy.policy.device,
+        server.policy.chain.device,
         cfg.inference.max_batch,
         cfg.inference.max_wait_ms,
     )

@@ -47,14 +47,15 @@ class ActorPolicy:
     """Greedy chain (ε-greedy) with the newest weights; ``version`` is 0 until weights were applied.
 
     ``threads`` sets torch's intra-op threads for the whole process (None leaves it alone, for tests that
-    share a process with other torch users).
+    share a process with other torch users). ``device``: where the chain runs (an actor: the CPU; the
+    inference server, ``actor.inference``: its accelerator).
     """
 
-    def __init__(self, cfg: Config, threads: int | None = 1) -> None:
+    def __init__(self, cfg: Config, threads: int | None = 1, device: str = "cpu") -> None:
         if threads is not None:
             torch.set_num_threads(threads)
         self.cfg = cfg
-        self.chain = make_policy(cfg, device="cpu")
+        self.chain = make_policy(cfg, device=device)
         self.chain.nets.eval().requires_grad_(False)
         self.version = 0
         self.step = 0

@@ -52,10 +52,10 @@ def _observations(cfg: Config, n: int, seed: int = 0) -> list[Observation]:
     ]
 
 
-def _weights(cfg: Config, version: int = 1, seed: int = 0) -> bytes:
+def _weights(cfg: Config, version: int = 1, seed: int = 0, run: str = "") -> bytes:
     torch.manual_seed(seed)
     agent = Agent(cfg)
-    return encode_weights(version, 10 * version, agent.arch, agent.weights())
+    return encode_weights(version, 10 * version, agent.arch, agent.weights(), run=run)
 
 
 @pytest.mark.parametrize("space", ["xyt", "6dof"])
@@ -74,9 +74,9 @@ def test_batched_chain_returns_exactly_the_local_actions(space, precision, mask)
     from common.wire import decode_weights
 
     server = BatchedPolicy(cfg)
-    assert server.apply(decode_weights(message)) and server.version == 1
+    assert server.apply_weights(decode_weights(message)) and server.version == 1
     obs = _observations(cfg, 12)
-    actions, qs = server.act([ActRequest("a", i, o) for i, o in enumerate(obs)])
+    actions, qs = server.act_batch([ActRequest("a", i, o) for i, o in enumerate(obs)])
     expected = np.concatenate([local.act(o).actions for o in obs])
     assert actions.shape == (12, 3 if space == "xyt" else 6)
     np.testing.assert_array_equal(actions, expected)  # every level: pixel, θ (and z, φ, ψ)
@@ -109,9 +109,13 @@ def test_pretraining_weights_are_held_but_not_served():
     torch.manual_seed(0)
     agent = Agent(cfg)
     server = BatchedPolicy(cfg)
-    assert server.apply(decode_weights(encode_weights(1, 0, agent.arch, agent.weights(), phase="pretrain")))
+    assert server.apply_weights(
+        decode_weights(encode_weights(1, 0, agent.arch, agent.weights(), phase="pretrain"))
+    )
     assert server.version == 1 and not server.ready  # actors act only with self-play weights
-    assert server.apply(decode_weights(encode_weights(2, 5, agent.arch, agent.weights(), phase="selfplay")))
+    assert server.apply_weights(
+        decode_weights(encode_weights(2, 5, agent.arch, agent.weights(), phase="selfplay"))
+    )
     assert server.ready and server.phase == "selfplay"
 
 
@@ -133,9 +137,9 @@ def test_bf16_broadcast_halves_the_message_and_keeps_local_equal_to_remote():
     local = ActorPolicy(cfg, threads=None)
     local.apply(half)
     server = BatchedPolicy(cfg)
-    server.apply(decoded)
+    server.apply_weights(decoded)
     obs = _observations(cfg, 8, seed=9)
-    actions, qs = server.act([ActRequest("a", i, o) for i, o in enumerate(obs)])
+    actions, qs = server.act_batch([ActRequest("a", i, o) for i, o in enumerate(obs)])
     np.testing.assert_array_equal(actions, np.concatenate([local.act(o).actions for o in obs]))
     exact = ActorPolicy(cfg, threads=None)
     exact.apply(full)
@@ -150,9 +154,11 @@ class Hub:
     def __init__(self, port: int, cfg: Config) -> None:
         self.session = open_session(TransportConfig(listen=[f"tcp/127.0.0.1:{port}"], shared_memory=False))
         self.weights: bytes | None = None
+        self.asked = 0  # weights/latest queries answered or not
         self._q = self.session.declare_queryable(f"asrse3/{cfg.run.name}/weights/latest", self._answer)
 
     def _answer(self, query) -> None:  # noqa: ANN001 - zenoh.Query
+        self.asked += 1
         if self.weights is not None:
             query.reply(query.key_expr, self.weights)
         query.drop()
@@ -270,6 +276,43 @@ def test_dynamic_batching_counts_batches_and_bounds_the_lone_wait(hub, port):
             np.testing.assert_array_equal(r.action, local.act(obs[i]).actions[0])
             assert r.policy_version == 1 and r.server == "0" and r.q_values is None
     finally:
+        srv.close()
+
+
+def test_the_server_gates_weights_like_an_actor(hub, port):
+    """The inference server takes weights through the actor's gate: a broadcast far ahead of the learner's
+    confirmed version is checked with the learner (``weights/latest``) and not applied, another run's weights
+    are refused, the learner's next version is applied."""
+    from common.transport import DataPublisher
+
+    cfg = _cfg(port)
+    run = f"{cfg.run.name}:aaaa"
+    hub.weights = _weights(cfg, version=1, run=run)
+    srv = ServerThread(cfg)
+    pub = DataPublisher(hub.session, f"asrse3/{cfg.run.name}/weights")
+    try:
+        _wait_weights(srv.server, 1)
+        assert pub.wait_matched(10)
+
+        def until(what: str, done) -> None:  # noqa: ANN001
+            deadline = time.monotonic() + 15
+            while not done():
+                assert time.monotonic() < deadline, what
+                time.sleep(0.02)
+
+        asked = hub.asked
+        pub.put(_weights(cfg, version=2**40, seed=1, run=run))
+        until("the far-ahead broadcast was not checked with the learner", lambda: hub.asked > asked)
+        pub.put(_weights(cfg, version=2, seed=1, run="other-run:bbbb"))
+        until("another run's weights were not refused", lambda: srv.server.feed.refused == 1)
+        assert srv.server.feed.client.gate.refused == {"other_run": 1}
+        pub.put(_weights(cfg, version=2, seed=2, run=run))
+        _wait_weights(srv.server, 2)
+        time.sleep(0.3)  # nothing else is on its way
+        assert srv.server.policy.version == 2 and srv.server.counters.weights_applied == 2
+        assert srv.server.stats()["weights_refused"] == 1
+    finally:
+        pub.close()
         srv.close()
 
 
