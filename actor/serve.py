@@ -35,7 +35,6 @@ from typing import Any
 
 import numpy as np
 
-from actor.env.env import PICK_MIN_Z, PICK_WINDOW
 from actor.inference import BatchedPolicy
 from common.act_wire import (
     ServeReply,
@@ -47,6 +46,7 @@ from common.act_wire import (
 from common.actions import grid_from_config
 from common.client import DEFAULT_NAME, DEFAULT_PORT, PolicyClient, in_hand_image
 from common.config import Config, config_from_dict, load_config
+from common.geometry import heuristic_z
 from common.keys import Keys, check_chunk
 from common.transport import QueueQueryable, declare_alive, open_session
 from common.wire import WireError, WireSpec
@@ -55,19 +55,6 @@ from learner.checkpoint import read_checkpoint
 log = logging.getLogger("asrse3.serve")
 
 POLL_SECONDS = 0.1
-
-
-def heuristic_height(heightmap: np.ndarray, px: int, py: int, primitive: str, env_cfg: Any) -> float:
-    """The x-y-θ gripper height of the simulator (docs/environment.md §2) with the standard 8×8 window."""
-    n = heightmap.shape[0]
-    window = heightmap[
-        max(px - PICK_WINDOW, 0) : min(px + PICK_WINDOW, n),
-        max(py - PICK_WINDOW, 0) : min(py + PICK_WINDOW, n),
-    ]
-    top = float(window.max()) if window.size else 0.0
-    if primitive == "pick":
-        return max(top - env_cfg.pick_z_offset, PICK_MIN_Z)
-    return top + env_cfg.place_z_offset
 
 
 class PolicyServer:
@@ -79,7 +66,7 @@ class PolicyServer:
         self.spec = WireSpec.from_config(self.cfg)
         self.grid = grid_from_config(self.cfg.env)
         self.policy = BatchedPolicy(self.cfg, device)
-        self.policy.policy.load_weights(ckpt.agent["nets"], arch=ckpt.arch)
+        self.policy.chain.load_weights(ckpt.agent["nets"], arch=ckpt.arch)
         counters = ckpt.counters
         self.identity = {
             "file": Path(checkpoint).name,
@@ -102,12 +89,12 @@ class PolicyServer:
 
     def reply_for(self, request: int, obs: Any) -> ServeReply:
         """The greedy action of one observation as grid indices, pose, primitive and Q-values."""
-        result = self.policy.policy.act(obs)
+        result = self.policy.act(obs)
         action = result.actions[0]
         primitive = "place" if obs.holding else "pick"
         z = None
         if self.grid.action_space == "xyt":
-            z = heuristic_height(obs.heightmap, int(action[0]), int(action[1]), primitive, self.cfg.env)
+            z = heuristic_z(obs.heightmap, int(action[0]), int(action[1]), primitive, self.cfg.env)
         pose = dataclasses.asdict(self.grid.to_pose(action, z))
         q_levels = [float(result.q_values[0][0].reshape(-1)[action[0] * self.grid.size + action[1]])]
         q_levels += [float(q[0][a]) for q, a in zip(result.q_values[1:], action[2:], strict=False)]

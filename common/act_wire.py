@@ -35,7 +35,7 @@ import numpy as np
 
 from common.keys import check_chunk
 from common.transition import Observation
-from common.wire import VERSION, WireError, WireSpec, pack_array, unpack_array
+from common.wire import VERSION, WireError, WireSpec, pack_array, unpack_array, unpack_message
 
 MAX_REQUEST_BYTES = 1 << 22  # 4 MiB: a 90×90 heightmap and a 3×24×24 image in float32 are ~40 KB
 MAX_HEIGHT = 1.0  # metres; larger heights are a unit error (millimetres?) or a broken depth image
@@ -53,19 +53,7 @@ def _pack(kind: str, body: dict[str, Any]) -> bytes:
 
 
 def _unpack(data: bytes | bytearray | memoryview, kinds: tuple[str, ...]) -> dict[str, Any]:
-    if len(data) > MAX_REQUEST_BYTES:
-        raise WireError(f"message of {len(data)} bytes exceeds the limit of {MAX_REQUEST_BYTES}")
-    try:
-        msg = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
-    except Exception as exc:  # msgpack raises several unrelated types on garbage
-        raise WireError(f"not a msgpack message: {type(exc).__name__}: {exc}") from exc
-    if not isinstance(msg, dict):
-        raise WireError(f"message must be a msgpack map, got {type(msg).__name__}")
-    if msg.get("v") != VERSION:
-        raise WireError(f"field 'v': schema version {msg.get('v')!r}, this build speaks {VERSION}")
-    if msg.get("kind") not in kinds:
-        raise WireError(f"field 'kind': expected {' or '.join(kinds)}, got {msg.get('kind')!r}")
-    return msg
+    return unpack_message(data, kinds, MAX_REQUEST_BYTES)
 
 
 def _field(msg: dict[str, Any], name: str, types: type | tuple[type, ...]) -> Any:

@@ -31,6 +31,8 @@ HALF = CROP // 2
 # Grid angles put some rotated voxel centres exactly on a rounding boundary (sin(π/6)·odd = k + 0.5); this
 # bias moves the boundary off them so float32 and float64 implementations agree.
 ROUND_BIAS = 1e-3
+PICK_WINDOW = 4  # half-width (px) of the heuristic-z window: rows px−4..px+3 (8×8)
+PICK_MIN_Z = 0.01  # m: the lowest pick height the heuristic gives
 
 
 def euler_zyx(
@@ -186,6 +188,21 @@ def projection(
     vox = occ[b, idx[..., 0], idx[..., 1], idx[..., 2]] & ok
     vox = fill_holes(vox)
     return np.stack([vox.sum(axis=3), vox.sum(axis=2), vox.sum(axis=1)], axis=1).astype(np.float32)
+
+
+def heuristic_z(
+    heightmap: np.ndarray, px: int, py: int, primitive: str, cfg: EnvConfig, half: int = PICK_WINDOW
+) -> float:
+    """The x-y-θ gripper height (docs/environment.md §2), one definition for the simulator and the policy
+    server: the highest point in rows px−half..px+half−1 and columns py−half..py+half−1 (clipped to the
+    image), minus ``cfg.pick_z_offset`` (at least ``PICK_MIN_Z``) for a pick, plus ``cfg.place_z_offset`` for a
+    place. The simulator widens ``half`` when placing a held brick or roof (it knows what it holds)."""
+    n = heightmap.shape[0]
+    window = heightmap[max(px - half, 0) : min(px + half, n), max(py - half, 0) : min(py + half, n)]
+    top = float(window.max()) if window.size else 0.0
+    if primitive == "pick":
+        return max(top - cfg.pick_z_offset, PICK_MIN_Z)
+    return top + cfg.place_z_offset
 
 
 def heightmap_from_points(points_xyz: np.ndarray, cfg: EnvConfig) -> np.ndarray:

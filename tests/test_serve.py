@@ -20,11 +20,11 @@ from conftest import ROOT, block_scene, run_cli, tiny_config
 
 from actor.evaluate import evaluate
 from actor.policy import ActorPolicy
-from actor.serve import PolicyServer, heuristic_height
+from actor.serve import PolicyServer
 from common.act_wire import decode_serve_reply, encode_serve_request
 from common.client import PolicyClient, PolicyError, in_hand_image
 from common.config import TransportConfig
-from common.geometry import heightmap_from_points, rotated_crop
+from common.geometry import heightmap_from_points, heuristic_z, rotated_crop
 from common.masks import action_mask
 from common.transition import Observation, in_hand_channels
 from common.transport import open_session
@@ -124,7 +124,7 @@ def served(checkpoint, port):
 def test_client_gets_grid_action_pose_q_and_checkpoint_identity(served, checkpoint):
     server, client = served
     local = ActorPolicy(server.cfg, threads=None)
-    local.load_state(server.policy.policy.weights(), version=3)
+    local.load_state(server.policy.chain.weights(), version=3)
     hm = block_scene(np.random.default_rng(2), 1)[0]
     reply = client.act(hm)
     expected = local.act(Observation(hm, np.zeros((1, 24, 24), np.float32), False))
@@ -135,7 +135,7 @@ def test_client_gets_grid_action_pose_q_and_checkpoint_identity(served, checkpoi
     assert reply.pose["x"] == pytest.approx(0.35 + (px + 0.5) * res)
     assert reply.pose["y"] == pytest.approx(-0.15 + (py + 0.5) * res)
     assert reply.pose["theta"] == pytest.approx(th * np.pi / 8)
-    assert reply.pose["z"] == pytest.approx(heuristic_height(hm, px, py, "pick", server.cfg.env))
+    assert reply.pose["z"] == pytest.approx(heuristic_z(hm, px, py, "pick", server.cfg.env))
     assert reply.pose["phi"] == reply.pose["psi"] == 0.0
     assert reply.q_value == pytest.approx(float(expected.q_values[1][0].max()), abs=1e-6)
     assert reply.q_levels[0] == pytest.approx(float(expected.q_values[0][0].max()), abs=1e-6)
@@ -163,7 +163,7 @@ def test_the_policy_server_applies_the_checkpoints_action_mask(tmp_path, space):
     server = PolicyServer(ckpt)
     local, unmasked = ActorPolicy(cfg, threads=None), ActorPolicy(tiny_config(*sets), threads=None)
     for policy in (local, unmasked):
-        policy.load_state(server.policy.policy.weights(), version=1)
+        policy.load_state(server.policy.chain.weights(), version=1)
     off = 0
     for hm in block_scene(np.random.default_rng(4), 12, blocks=1, noise=0.009):  # noise below the mask height
         reply = decode_serve_reply(server.answer(encode_serve_request(1, hm)))

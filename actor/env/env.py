@@ -27,10 +27,8 @@ from common.config import EnvConfig
 from common.transition import Observation, in_hand_channels
 
 PRIMITIVES = ("pick", "place")
-PICK_WINDOW = 4  # half-width (px) of the heuristic-z window: rows px−4..px+3 (8×8)
-# Wider windows when placing a held elongated object, so its whole footprint is considered.
+# Wider heuristic-z windows when placing a held elongated object, so its whole footprint is considered.
 PLACE_WINDOWS = {"brick": 18, "random_brick": 18, "roof": 13}
-PICK_MIN_Z = 0.01
 NOISE_CELLS = 6
 
 
@@ -193,17 +191,11 @@ class BlockEnv:
         return proj[0].astype(np.float32)
 
     def heuristic_z(self, heightmap: np.ndarray, px: int, py: int, primitive: str) -> float:
-        """docs/environment.md §2: the max height in a window around (px, py), minus the pick offset (at least
-        PICK_MIN_Z) or plus the place offset; the window widens when placing a held brick or roof."""
-        half = PICK_WINDOW
+        """``common.geometry.heuristic_z``, with the window widened when placing a held brick or roof."""
+        half = geometry.PICK_WINDOW
         if primitive == "place" and self.holding is not None:
-            half = PLACE_WINDOWS.get(self.holding.kind, PICK_WINDOW)
-        n = heightmap.shape[0]
-        window = heightmap[max(px - half, 0) : min(px + half, n), max(py - half, 0) : min(py + half, n)]
-        top = float(window.max()) if window.size else 0.0
-        if primitive == "pick":
-            return max(top - self.cfg.pick_z_offset, PICK_MIN_Z)
-        return top + self.cfg.place_z_offset
+            half = PLACE_WINDOWS.get(self.holding.kind, geometry.PICK_WINDOW)
+        return geometry.heuristic_z(heightmap, px, py, primitive, self.cfg, half)
 
     def object_poses(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """(centre, xyzw quaternion) of every object, in ``objects`` order."""
