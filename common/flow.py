@@ -36,6 +36,7 @@ HOLD, GO = "hold", "go"
 STATES = (HOLD, GO)
 REFRESH_SECONDS = 1.0
 HOLD_TTL = 5.0
+LOG_SECONDS = 30.0  # holds can come every env step under a slow learner: one log line per this many seconds
 MAX_FLOW_BYTES = 1024
 
 
@@ -87,21 +88,23 @@ class FlowPublisher:
     def __init__(self, session: zenoh.Session, keys: Keys) -> None:
         self._pub = DataPublisher(session, keys.flow, block=False)
         self.state = GO
-        self.changes = 0
-        self._last = -math.inf
+        self.holds = 0
+        self._last = self._logged = -math.inf
 
     def update(self, state: str, inserts: int, samples: int, ratio: float, now: float) -> None:
         if state == self.state and now - self._last < REFRESH_SECONDS:
             return
-        if state != self.state:
-            self.changes += 1
-            log.info(
-                "replay: actors %s (samples per insert %.2f: %d samples, %d inserts)",
-                "held" if state == HOLD else "released",
-                ratio,
-                samples,
-                inserts,
-            )
+        if state == HOLD and self.state != HOLD:
+            self.holds += 1
+            if now - self._logged >= LOG_SECONDS:
+                self._logged = now
+                log.info(
+                    "replay: actors held (%d holds so far; samples per insert %.2f: %d samples, %d inserts)",
+                    self.holds,
+                    ratio,
+                    samples,
+                    inserts,
+                )
         self.state, self._last = state, now
         self._pub.put(encode_flow(state, inserts, samples, ratio))
 
@@ -120,6 +123,7 @@ class FlowGate:
         self.bad = 0
         self.held_s = 0.0
         self.holds = 0
+        self._logged = -math.inf
         self._sub = session.declare_subscriber(keys.flow, self._on_flow)
 
     def _on_flow(self, sample: zenoh.Sample) -> None:
@@ -141,22 +145,27 @@ class FlowGate:
         return flow
 
     def wait(self, stop: threading.Event, poll: float = 0.02) -> float:
-        """Block while held (or until ``stop``); returns the seconds waited and logs the hold."""
+        """Block while held (or until ``stop``); returns the seconds waited. Logs the hold, at most once
+        per ``LOG_SECONDS``."""
         flow = self.held()
         if flow is None:
             return 0.0
         t0 = time.monotonic()
         self.holds += 1
-        log.info(
-            "actor %s: held by the replay's rate limiter (samples per insert %.2f), waiting for go",
-            self.name,
-            flow.ratio,
-        )
+        if t0 - self._logged >= LOG_SECONDS:
+            self._logged = t0
+            log.info(
+                "actor %s: held by the replay's rate limiter (samples per insert %.2f; %d holds, %.1f s "
+                "held so far): the learner is behind",
+                self.name,
+                flow.ratio,
+                self.holds,
+                self.held_s,
+            )
         while not stop.is_set() and self.held() is not None:
             stop.wait(poll)
         waited = time.monotonic() - t0
         self.held_s += waited
-        log.info("actor %s: released after %.1f s", self.name, waited)
         return waited
 
     def close(self) -> None:

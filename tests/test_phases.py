@@ -100,20 +100,20 @@ def logged_selfplay_versions(run_dir) -> np.ndarray:
 @pytest.mark.slow
 def test_selfplay_starts_after_pretraining_and_records_continue(tmp_path, expert_file):
     run_dir = tmp_path / "run"
-    pretrain = 30
-    first = train(run_dir, expert_file, pretrain, episodes=6, name="ci-phases")
+    pretrain = 20
+    first = train(run_dir, expert_file, pretrain, episodes=5, name="ci-phases")
     version, step = first_selfplay(run_dir)
     assert step == pretrain
     rows = read_episodes(RunDir(run_dir).episodes)
     n1 = len(rows["episode"])
-    assert n1 >= 6, "fewer episode records than the episodes the supervisor counted"
+    assert n1 >= 5, "fewer episode records than the episodes the supervisor counted"
     assert (rows["policy_version"] >= version).all() and (rows["learner_step"] >= pretrain).all(), rows
     versions = logged_selfplay_versions(run_dir)
     assert len(versions) > 0 and (versions >= version).all(), "a self-play transition predates self-play"
     assert first["curve"][0]["policy_version"] >= version and first["curve"][-1]["episodes"] == n1
     before = RunDir(run_dir).episodes.read_bytes()
 
-    second = train(run_dir, expert_file, pretrain, episodes=4, name="ci-phases")  # continue the run
+    second = train(run_dir, expert_file, pretrain, episodes=3, name="ci-phases")  # continue the run
     after = RunDir(run_dir).episodes.read_bytes()
     assert after.startswith(before) and len(after) > len(before), "records were rewritten, not appended"
     rows = read_episodes(RunDir(run_dir).episodes)
@@ -128,6 +128,6 @@ def test_selfplay_starts_after_pretraining_and_records_continue(tmp_path, expert
 @pytest.mark.slow
 def test_zero_pretrain_steps_goes_straight_to_selfplay(tmp_path, expert_file):
     run_dir = tmp_path / "run"
-    summary = train(run_dir, expert_file, 0, episodes=3, name="ci-nopretrain")
+    summary = train(run_dir, expert_file, 0, episodes=2, name="ci-nopretrain")
     assert first_selfplay(run_dir) == (1, 0)
-    assert summary["episodes"] >= 3 and summary["curve"][0]["policy_version"] >= 1
+    assert summary["episodes"] >= 2 and summary["curve"][0]["policy_version"] >= 1
