@@ -21,6 +21,7 @@ import io
 import os
 from dataclasses import astuple, dataclass, fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -57,11 +58,11 @@ def _row(rec: EpisodeRecord) -> list[str]:
 
 
 class EpisodeLog:
-    """Append-only episode records with duplicate keys skipped (one writer: the replay)."""
+    """Append-only episode records with duplicate keys skipped (one writer: the replay). The file (and its
+    folder) is created with the first record, so a replay that never sees an episode end leaves none."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.keys: set[tuple[str, int, int]] = set()
         if self.path.is_file() and self.path.stat().st_size:
             self._cut_torn_tail()
@@ -74,14 +75,8 @@ class EpisodeLog:
                     strict=True,
                 )
             )
-        new = not self.path.is_file() or self.path.stat().st_size == 0
-        self._file = open(self.path, "a", newline="")  # noqa: SIM115 - held open for the log's lifetime
-        self._writer = csv.writer(self._file)
+        self._file: io.TextIOWrapper | None = None
         self._dirty = False
-        if new:
-            self._writer.writerow(FIELDS)
-            self._dirty = True
-            self.sync()
 
     def _cut_torn_tail(self) -> None:
         data = self.path.read_bytes()
@@ -89,35 +84,47 @@ class EpisodeLog:
             with open(self.path, "r+b") as f:
                 f.truncate(data.rfind(b"\n") + 1)
 
+    def _writer(self) -> Any:  # a csv writer on the file, opened (with the header if new) on first use
+        if self._file is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            new = not self.path.is_file() or self.path.stat().st_size == 0
+            self._file = open(self.path, "a", newline="")  # noqa: SIM115 - held open for the log's lifetime
+            if new:
+                csv.writer(self._file).writerow(FIELDS)
+        return csv.writer(self._file)
+
     def __len__(self) -> int:
         return len(self.keys)
 
     def append(self, records: list[EpisodeRecord]) -> int:
         """Write the records not yet in the file; returns how many were written (call ``sync`` after)."""
-        written = 0
+        fresh = []
         for rec in records:
-            if rec.key in self.keys:
-                continue
-            self._writer.writerow(_row(rec))
-            self.keys.add(rec.key)
-            written += 1
-        self._dirty |= written > 0
-        return written
+            if rec.key not in self.keys:
+                self.keys.add(rec.key)
+                fresh.append(_row(rec))
+        if fresh:
+            self._writer().writerows(fresh)
+            self._dirty = True
+        return len(fresh)
 
     def flush(self) -> None:
         """Hand the rows written so far to the OS (they survive a crash of this process)."""
-        self._file.flush()
+        if self._file is not None:
+            self._file.flush()
 
     def sync(self) -> None:
         """Make the rows durable (fsync), if any were written since the last sync."""
-        if self._dirty:
+        if self._dirty and self._file is not None:
             self._file.flush()
             os.fsync(self._file.fileno())
             self._dirty = False
 
     def close(self) -> None:
         self.sync()
-        self._file.close()
+        if self._file is not None:
+            self._file.close()
+            self._file = None
 
 
 def read_episodes(path: str | Path) -> dict[str, np.ndarray]:

@@ -15,23 +15,28 @@ def test_append_continue_and_skip_duplicates(tmp_path):
     log = EpisodeLog(path)
     assert log.append([rec("0", 0, 0), rec("0", 0, 1, False, "step cap"), rec("1", 0, 0)]) == 3
     assert log.append([rec("0", 0, 1)]) == 0  # the same (actor, incarnation, episode) again
+    assert log.append([rec("2", 0, 0), rec("2", 0, 0)]) == 1  # and twice in one call
     log.close()
     log = EpisodeLog(path)  # a continued run: appends, keeps what was there
-    assert len(log) == 3
+    assert len(log) == 4
     assert log.append([rec("0", 1, 0), rec("0", 0, 0)]) == 1  # new incarnation yes, old episode no
     log.close()
     rows = read_episodes(path)
     assert path.read_text().splitlines()[0] == ",".join(FIELDS)
-    assert rows["actor"].tolist() == ["0", "0", "1", "0"]
-    assert rows["incarnation"].tolist() == [0, 0, 0, 1]
-    assert rows["success"].tolist() == [True, False, True, True]
-    assert rows["invalid_reason"].tolist() == ["", "step cap", "", ""]
-    assert rows["learner_step"].tolist() == [120] * 4 and rows["reward"].dtype == np.float64
+    assert rows["actor"].tolist() == ["0", "0", "1", "2", "0"]
+    assert rows["incarnation"].tolist() == [0, 0, 0, 0, 1]
+    assert rows["success"].tolist() == [True, False, True, True, True]
+    assert rows["invalid_reason"].tolist() == ["", "step cap", "", "", ""]
+    assert rows["learner_step"].tolist() == [120] * 5 and rows["reward"].dtype == np.float64
 
 
-def test_empty_file_reads_as_no_episodes(tmp_path):
-    EpisodeLog(tmp_path / "none.csv").close()
-    assert len(read_episodes(tmp_path / "none.csv")["success"]) == 0
+def test_no_records_no_file_and_a_header_only_file_reads_as_no_episodes(tmp_path):
+    log = EpisodeLog(tmp_path / "sub" / "none.csv")
+    assert log.append([]) == 0
+    log.close()
+    assert not (tmp_path / "sub").exists()  # a replay that never saw an episode end leaves nothing
+    (tmp_path / "header.csv").write_text(",".join(FIELDS) + "\n")
+    assert len(read_episodes(tmp_path / "header.csv")["success"]) == 0
 
 
 def test_torn_tail_is_cut_and_bad_files_are_named(tmp_path):
@@ -80,5 +85,5 @@ def test_success_curve_over_1000_episodes_from_the_records(tmp_path):
     }
     assert by_n[1500] == 0.0 and by_n[2000] == pytest.approx(0.5) and by_n[2500] == 1.0
     assert len(curve) <= 301 and curve[0]["episodes"] == 1
-    EpisodeLog(tmp_path / "none.csv").close()
+    (tmp_path / "none.csv").write_text(",".join(FIELDS) + "\n")
     assert success_curve(read_episodes(tmp_path / "none.csv")) == []
