@@ -63,6 +63,10 @@ class ReplayStat:
     EPISODES = "episodes"  # self-play episode records in the run folder's episodes.csv
     FRAMES = "frames"
     LOG_RECORDS = "log_records"
+    # Segment-log damage found when the tables were restored, per table (``asrse3 status`` shows it when non-zero):
+    LOG_DAMAGE = "log_damage"  # stretches of bytes skipped (torn tails included)
+    LOG_TORN = "log_torn"  # of those, torn tails (a crash mid-write)
+    LOG_MISSING = "log_missing"  # segment files missing from the numbering (deleted?)
     INSERT_RATE = "insert_rate"
     SAMPLE_RATE = "sample_rate"
 

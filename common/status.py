@@ -50,6 +50,22 @@ def collect(transport: TransportConfig, run: str, seconds: float) -> dict[str, A
     return {"alive": alive, "latest": dict(latest), "episodes": list(episodes)}
 
 
+def _log_damage(rep: dict[str, Any]) -> str:
+    """The replay's segment-log damage found at restore, or "" when there was none."""
+    parts = [
+        f"{what} {counts}"
+        for key, what in (
+            (ReplayStat.LOG_DAMAGE, "stretches skipped"),
+            (ReplayStat.LOG_TORN, "of them torn tails"),
+            (ReplayStat.LOG_MISSING, "segment files missing"),
+        )
+        if any((counts := rep.get(key, {})).values())
+    ]
+    if not parts:
+        return ""
+    return "replay log damage at restore (see the replay's log): " + "  ".join(parts)
+
+
 def render(picture: dict[str, Any]) -> str:
     """Human-readable lines of what ``collect`` returned."""
     latest, lines = picture["latest"], []
@@ -70,6 +86,8 @@ def render(picture: dict[str, Any]) -> str:
                 f"  actors {rep.get(ReplayStat.FLOW, '?')}  learner waited {rep.get(ReplayStat.LEARNER_WAIT_S, 0):.0f} s"
                 f"  actors held {rep.get(ReplayStat.ACTOR_HOLD_S, 0):.0f} s  episode records {rep.get(ReplayStat.EPISODES, 0)}"
             )
+        if damage := _log_damage(rep):
+            lines.append(damage)
     if lrn := latest.get("learner/0"):
         lines.append(
             f"learner: step {lrn.get(LearnerStat.STEP, '?')}  phase {learner_phase(lrn)}  "

@@ -11,7 +11,8 @@ Threads, none of which blocks a Zenoh callback (callbacks only enqueue):
   against the run's ``WireSpec``), checked against the delivery state (duplicates are re-acked, not stored;
   stale incarnations are refused), appended to the segment log of its table, inserted; at the end of a round
   the logs are fsync'ed and then every accepted or duplicate seq is acknowledged. A bad message is dropped
-  with one log line naming its sender and the reason, and counted in ``rejected`` by reason.
+  with one log line naming its sender and the reason (the first ones of each reason; then a summary line of
+  the counts every few seconds, ``common.loglimit``), and counted in ``rejected`` by reason.
 - sampler: answers sample requests (``wire.encode_sample_request(batch_size, phase)``) with a batch
   (``wire.decode_sample_reply`` → ``BatchMessage``) pre-packed after the previous reply, or with a
   ``Retry(reason, after)`` while the tables are below ``min_size`` or the rate limiter holds the learner back.
@@ -19,7 +20,8 @@ Threads, none of which blocks a Zenoh callback (callbacks only enqueue):
   whether the self-play actors must hold; ``common.flow.FlowPublisher`` puts hold / go on ``flow`` when that
   changes and refreshes it with the stats.
 - stats: sizes, totals, insert / sample rates, rejected counts by reason, the measured samples per insert
-  with its band, how long the learner was refused and the actors held, the episode records written.
+  with its band, how long the learner was refused and the actors held, the episode records written, the
+  segment-log damage found at restore (stretches skipped, torn tails, missing segment files, per table).
 
 Episode records: the last transition of a self-play episode carries its ``EpisodeOutcome``; when that
 transition is first stored, its row goes to ``RunDir.episodes`` (``common.episodes.EpisodeLog``) — written
@@ -51,6 +53,7 @@ from common.dataset import DatasetError, iter_dataset, scan_dataset
 from common.episodes import EpisodeLog, EpisodeRecord
 from common.flow import FlowPublisher
 from common.keys import Keys
+from common.loglimit import RefusalLog
 from common.rundir import RunDir
 from common.runtime import RoleRuntime, RunOutcome, Service, Stop
 from common.statkeys import ReplayStat
@@ -128,6 +131,7 @@ class ReplayService(Service):
         self.delivery = Delivery()
         self.rng = np.random.default_rng(seed)
         self.rejected: Counter[str] = Counter()
+        self.refusals = RefusalLog(log, "replay: dropped transitions")
         self.duplicates = 0
         self.inserted = [0, 0]
         self.samples_served = 0
@@ -201,7 +205,7 @@ class ReplayService(Service):
     # -- ingest -----------------------------------------------------------------------------------------
     def _reject(self, sender: str, reason: str, detail: str) -> None:
         self.rejected[reason] += 1
-        log.warning("replay: dropped a transition from '%s': %s", sender, detail)
+        self.refusals.warn(reason, sender, "replay: dropped a transition from '%s': %s", sender, detail)
 
     def _store(self, msg: Any, raw: bytes, persist: bool) -> None:
         """Persist (when ingesting) and insert one accepted transition, and record it as delivered."""
@@ -379,7 +383,13 @@ class ReplayService(Service):
             ReplayStat.EPISODES: len(self.episodes),
             ReplayStat.FRAMES: {t.name: t.frames_live for t in self.storage.tables},
             ReplayStat.LOG_RECORDS: [lg.records for lg in self.logs],
+            ReplayStat.LOG_DAMAGE: self._per_log(lambda lg: len(lg.damage)),
+            ReplayStat.LOG_TORN: self._per_log(lambda lg: lg.cut),
+            ReplayStat.LOG_MISSING: self._per_log(lambda lg: len(lg.missing)),
         }
+
+    def _per_log(self, count: Callable[[SegmentLog], int]) -> dict[str, int]:
+        return {name: count(lg) for name, lg in zip(TABLE_NAMES, self.logs, strict=True)}
 
     def _stats_loop(self) -> None:
         last, last_t = (sum(self.inserted), self.samples_served), time.monotonic()
@@ -392,6 +402,7 @@ class ReplayService(Service):
             last, last_t = (sum(self.inserted), self.samples_served), now
             self.runtime.publish_stats(data)
             self._update_flow()  # also the refresh of an unchanged state
+            self.refusals.flush()
 
     # -- lifetime ---------------------------------------------------------------------------------------
     def _guarded(self, loop: Callable[..., None], *args: Any) -> None:
@@ -423,6 +434,7 @@ class ReplayService(Service):
                 pass
             for t in threads:
                 t.join()
+        self.refusals.flush(force=True)
         if self.failure is not None:
             raise RuntimeError("replay: a service thread failed") from self.failure
         return {"outcome": self.runtime.outcome(finished=False), **self.stats()}
