@@ -10,12 +10,15 @@ and continues at that episode, producing the file an uninterrupted run would hav
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import itertools
 import multiprocessing as mp
 import signal
 import sys
 import time
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -121,14 +124,7 @@ def dataset_header(cfg: Config, seed: int) -> dict[str, Any]:
     return make_header(cfg.env.task, cfg.env.action_space, config, creation)
 
 
-def generate(
-    cfg: Config, out: str | Path, transitions: int, workers: int, seed: int, stream: TextIO | None = None
-) -> dict[str, Any]:
-    """Generate until the file at ``out`` holds ≥ ``transitions`` transitions; returns the run's summary.
-
-    Whole episodes only, so the file may end up to one episode past the target. Ctrl-C stops cleanly:
-    the complete episodes are kept, the summary says ``interrupted``.
-    """
+def _check_args(cfg: Config, transitions: int, workers: int) -> None:
     if transitions <= 0:
         raise UsageError(f"--transitions must be positive, got {transitions}")
     if workers < 1:
@@ -137,6 +133,43 @@ def generate(
 
     if cfg.env.task not in TASK_NAMES:
         raise UsageError(f"unknown task {cfg.env.task!r} (known: {', '.join(TASK_NAMES)})")
+
+
+def _results(pool: Any, args: tuple, first: int, workers: int) -> Iterator[EpisodeResult]:
+    """The results of episodes ``first``, ``first + 1``, ... in order: in this process, or from the pool with
+    two episodes per worker in flight."""
+    if pool is None:
+        for episode in itertools.count(first):
+            yield run_episode(*args, episode)
+    pending: deque = deque()
+    submitted = first
+    while True:
+        while len(pending) < 2 * workers:
+            pending.append(pool.apply_async(_work, (submitted,)))
+            submitted += 1
+        yield pending.popleft().get()
+
+
+@contextlib.contextmanager
+def _ctrl_c_held() -> Iterator[None]:
+    """Ctrl-C waits until the block is done (a chunk written and counted), so the summary counts exactly what
+    the file holds."""
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def generate(
+    cfg: Config, out: str | Path, transitions: int, workers: int, seed: int, stream: TextIO | None = None
+) -> dict[str, Any]:
+    """Generate until the file at ``out`` holds ≥ ``transitions`` transitions; returns the run's summary.
+
+    Whole episodes only, so the file may end up to one episode past the target. Ctrl-C stops cleanly:
+    the complete episodes are kept, the summary says ``interrupted``.
+    """
+    _check_args(cfg, transitions, workers)
     writer = DatasetWriter(out, dataset_header(cfg, seed), resume=True)
     counts = dataset_counts(writer.chunks)
     next_episode, valid, rows = counts["episodes_tried"], counts["episodes"], writer.rows
@@ -150,23 +183,17 @@ def generate(
     args = (cfg.env.task, cfg.env, cfg.expert, seed)
     if workers > 1:
         pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=args)
-    pending: deque = deque()
     try:
+        results = _results(pool, args, next_episode, workers)
         while rows < transitions:
-            while pool is not None and len(pending) < 2 * workers:
-                pending.append(pool.apply_async(_work, (next_episode + len(pending),)))
-            result = pending.popleft().get() if pool is not None else run_episode(*args, next_episode)
+            result = next(results)
             next_episode = result.episode + 1
             env_steps += result.env_steps
             if result.batch is not None:
-                # Ctrl-C waits until the chunk is written, so the summary counts exactly what the file holds.
-                signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-                try:
+                with _ctrl_c_held():
                     writer.append(result.batch, meta={"episodes": 1, "next_episode": next_episode})
                     valid += 1
                     rows += len(result.batch)
-                finally:
-                    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
             progress.update(rows, **_progress_fields(next_episode - tried0, valid - valid0))
     except KeyboardInterrupt:
         interrupted = True
