@@ -223,6 +223,7 @@ def subscribe(session: Any, keys: Any, recorder: MetricsRecorder) -> Any:
 def metrics_main(argv: list[str] | None = None) -> int:
     """``asrse3 metrics``: record a run's stats into ``<run dir>/metrics`` until Ctrl-C or SIGTERM."""
     from common.keys import Keys
+    from common.security import for_role
     from common.transport import open_session
 
     p = argparse.ArgumentParser(
@@ -239,7 +240,7 @@ def metrics_main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     recorder = MetricsRecorder(Path(args.run_dir) / "metrics", cfg.run.success_window)
-    session = open_session(cfg.transport)
+    session = open_session(for_role(cfg.transport, "operator"))
     sub = subscribe(session, Keys(cfg.run.name), recorder)
     print(f"asrse3 metrics: recording run '{cfg.run.name}' into {recorder.dir}", flush=True)
     try:

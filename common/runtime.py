@@ -48,6 +48,7 @@ import zenoh
 from common.cli import EXIT_INTERRUPTED, setup_logging
 from common.config import Config
 from common.keys import Keys
+from common.security import for_role
 from common.transport import DataPublisher, declare_alive, open_session
 from common.wire import WireError, decode_control
 
@@ -169,7 +170,9 @@ class RoleRuntime:
         self.stop = stop if stop is not None else Stop()
         self.stack = contextlib.ExitStack()
         with self.guard():
-            self.session = session if session is not None else self.push(open_session(cfg.transport), "close")
+            if session is None:  # secure profile: the role's own user unless the config names one
+                session = self.push(open_session(for_role(cfg.transport, role, ident)), "close")
+            self.session = session
             self.control = self.enter(ControlListener(self.session, self.keys, role, ident, self.stop))
             self.stats = self.push(
                 DataPublisher(self.session, self.keys.stats(role, ident), block=False), "close"

@@ -7,8 +7,9 @@
   that signed the router, this user's certificate and key (mutual TLS), and the user/password.
 
 Credentials never come from the command line and are never logged: the user name comes from
-``transport.security.user`` (or ``ASRSE3_ZENOH_USER``), the password from ``ASRSE3_ZENOH_PASSWORD``,
-the file named by ``ASRSE3_ZENOH_PASSWORD_FILE``, or ``<security.dir>/<user>.password``.
+``transport.security.user``, else ``ASRSE3_ZENOH_USER``, else the role's own user (``for_role``: replay,
+learner, inference, ``actor-<id>``, operator); the password from ``ASRSE3_ZENOH_PASSWORD``, the file named
+by ``ASRSE3_ZENOH_PASSWORD_FILE``, or ``<security.dir>/<user>.password``.
 
 Actors have one user each (``actor-<id>``) and may only put their own ``transitions/<id>``,
 ``stats/actor/<id>`` and ``alive/actor/<id>``: that is what stops one actor impersonating another.
@@ -16,6 +17,7 @@ Actors have one user each (``actor-<id>``) and may only put their own ``transiti
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from dataclasses import dataclass, field
@@ -43,6 +45,27 @@ class SecurityError(Asrse3Error):
 def actor_user(ident: str | int) -> str:
     """The Zenoh user name of actor ``ident``."""
     return f"actor-{check_chunk(str(ident), 'actor id')}"
+
+
+def role_user(role: str, ident: str | int = 0) -> str:
+    """The user a role process runs as by default: ``actor-<ident>`` for an actor, the role's own name for
+    replay, learner and inference, ``operator`` for the operator's tools (status, metrics)."""
+    if role == "actor":
+        return actor_user(ident)
+    if role not in ROLE_USERS:
+        raise SecurityError(f"no Zenoh user for role {role!r}: one of actor, {', '.join(ROLE_USERS)}")
+    return role
+
+
+def for_role(transport_cfg: Any, role: str, ident: str | int = 0) -> Any:
+    """``transport_cfg`` with ``security.user`` set to ``role_user(role, ident)`` when the secure profile is on
+    and neither the config nor ``ASRSE3_ZENOH_USER`` names a user (those still win); otherwise unchanged.
+    So a launcher starts every role with one run config and no per-process user setting."""
+    sec = transport_cfg.security
+    if not sec.enabled or sec.user or os.environ.get(ENV_USER):
+        return transport_cfg
+    own = dataclasses.replace(sec, user=role_user(role, ident))
+    return dataclasses.replace(transport_cfg, security=own)
 
 
 @dataclass

@@ -19,11 +19,12 @@ from common.statkeys import ActorStat, LearnerStat, ReplayStat, learner_phase
 
 def collect(transport: TransportConfig, run: str, seconds: float) -> dict[str, Any]:
     """Listen for ``seconds`` and return the roles alive and each role's latest stats."""
+    from common.security import for_role
     from common.transport import open_session
     from common.wire import WireError, decode_stats
 
     keys = Keys(run)
-    session = open_session(transport)
+    session = open_session(for_role(transport, "operator"))
     latest: dict[str, dict[str, Any]] = {}
     episodes: list[dict[str, Any]] = []
 

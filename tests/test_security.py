@@ -28,7 +28,9 @@ from common.security import (
     access_control,
     apply_client_security,
     credentials,
+    for_role,
     grants,
+    role_user,
     router_config,
     router_config_json5,
 )
@@ -252,6 +254,68 @@ def test_open_session_in_the_secure_profile(router, caplog):
     cfg.transport.security.user = "actor-9"  # no such user: its files are missing
     with pytest.raises(SecurityError, match="actor-9.password"):
         open_session(cfg.transport)
+
+
+def test_each_role_defaults_to_its_own_user_and_an_explicit_one_wins(monkeypatch):
+    monkeypatch.delenv(ENV_USER, raising=False)
+    assert [role_user(r, 7) for r in ("actor", "replay", "learner", "inference", "operator")] == [
+        "actor-7", "replay", "learner", "inference", "operator",
+    ]  # fmt: skip
+    with pytest.raises(SecurityError, match="no Zenoh user for role 'router'"):
+        role_user("router")
+    with pytest.raises(ValueError, match="actor id"):
+        role_user("actor", "a/b")
+    open_cfg = load_config(None).transport
+    assert for_role(open_cfg, "actor", 3) is open_cfg  # the open profile has no users
+    cfg = load_config(None, ["transport.security.enabled=true"]).transport
+    assert for_role(cfg, "actor", 3).security.user == "actor-3"
+    assert for_role(cfg, "learner", 0).security.user == "learner"
+    assert cfg.security.user == ""  # a copy: the run config itself is not changed
+    monkeypatch.setenv(ENV_USER, "actor-5")  # the environment names the user: it wins over the role's
+    monkeypatch.setenv(ENV_PASSWORD, "pw")
+    assert credentials(for_role(cfg, "actor", 3).security) == ("actor-5", "pw")
+    monkeypatch.delenv(ENV_USER)
+    cfg.security.user = "operator"
+    assert for_role(cfg, "actor", 3).security.user == "operator"
+
+
+def test_role_runtimes_connect_as_their_own_user_without_a_user_setting(router, caplog, monkeypatch):
+    """Actor 1 and the learner open their sessions with one config that names no user; the router's ACL lets
+    each put only its own stats, so the operator seeing both proves each authenticated as its role's user."""
+    import logging
+
+    from common.runtime import RoleRuntime
+    from common.wire import decode_stats
+
+    caplog.set_level(logging.DEBUG)
+    monkeypatch.delenv(ENV_USER, raising=False)
+    out, port = router
+    cfg = load_config(None, [
+        f"run.name={RUN}", "transport.mode=client", f"transport.connect=[tls/localhost:{port}]",
+        "transport.security.enabled=true", f"transport.security.dir={out}",
+    ])  # fmt: skip
+    seen: list[tuple[str, str]] = []
+    operator = _client(out, port, "operator")
+    operator.declare_subscriber(
+        f"asrse3/{RUN}/stats/**",
+        lambda x: seen.append((lambda st: (st.role, st.ident))(decode_stats(x.payload.to_bytes()))),
+    )
+    runtimes = [RoleRuntime(cfg, "actor", 1), RoleRuntime(cfg, "learner", 0)]
+    try:
+        deadline = time.monotonic() + 10
+        while not {("actor", "1"), ("learner", "0")} <= set(seen) and time.monotonic() < deadline:
+            for rt in runtimes:
+                rt.publish_stats({"n": 1})
+            time.sleep(0.2)
+    finally:
+        for rt in runtimes:
+            rt.close()
+        operator.close()
+    assert {("actor", "1"), ("learner", "0")} <= set(seen)
+    for user in ("actor-1", "learner"):
+        assert (out / f"{user}.password").read_text().strip() not in caplog.text
+    with pytest.raises(SecurityError, match="actor-9.password"):  # actor 9 has no credentials
+        RoleRuntime(cfg, "actor", 9)
 
 
 def test_refused_at_open_without_valid_credentials(router, monkeypatch):
