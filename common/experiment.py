@@ -38,7 +38,8 @@ from common.cli import command
 from common.config import ConfigError, load_config
 from common.episodes import moving_average, read_episodes
 
-EXPERIMENTS_DIR = Path(__file__).resolve().parents[1] / "deploy" / "experiments"
+ROOT = Path(__file__).resolve().parents[1]  # the YAMLs name run configs relative to it
+EXPERIMENTS_DIR = ROOT / "deploy" / "experiments"
 
 
 @dataclass(frozen=True)
@@ -98,7 +99,7 @@ def load_experiment(name_or_path: str) -> Experiment:
             Algorithm(
                 a["name"],
                 a.get("label", a["name"]),
-                a["config"],
+                str(ROOT / a["config"]),
                 tuple(a.get("set", ())),
                 a.get("pretrain_steps"),
             )
@@ -122,7 +123,7 @@ def load_experiment(name_or_path: str) -> Experiment:
         raise ConfigError(f"experiment '{path}': missing or malformed key {exc}") from exc
 
 
-def plan(exp: Experiment, scale: float = 1.0, root: Path = Path("."), extra: Sequence[str] = ()) -> list[Run]:
+def plan(exp: Experiment, scale: float = 1.0, extra: Sequence[str] = ()) -> list[Run]:
     """Every run of ``exp`` at ``scale``, each with its effective overrides (checked by ``load_config``);
     ``extra`` overrides come last, for every run (e.g. a CPU recipe: ``model.size=compact``)."""
     if not 0 < scale <= 1:
@@ -130,7 +131,7 @@ def plan(exp: Experiment, scale: float = 1.0, root: Path = Path("."), extra: Seq
     runs = []
     for task in exp.tasks:
         for alg in exp.algorithms:
-            base = load_config(root / alg.config, [*alg.overrides, *extra])
+            base = load_config(alg.config, [*alg.overrides, *extra])
             pretrain = exp.pretrain_steps if alg.pretrain_steps is None else alg.pretrain_steps
             expert = (
                 _scaled(exp.expert_transitions, scale, 200)
@@ -149,7 +150,7 @@ def plan(exp: Experiment, scale: float = 1.0, root: Path = Path("."), extra: Seq
             for seed in exp.seeds:
                 name = f"{exp.name}-{task}-{alg.name}-s{seed}"
                 overrides = (*sets, f"run.seed={seed}", f"run.name={name}")
-                load_config(root / alg.config, list(overrides))
+                load_config(alg.config, list(overrides))
                 runs.append(
                     Run(
                         task,
