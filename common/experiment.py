@@ -375,20 +375,27 @@ def experiment_main(argv: list[str] | None = None) -> int:
         for run in runs:
             print(f"{run.name}: episodes {run.episodes}, expert {run.expert}, {' '.join(run.overrides)}")
         return 0
-    results, t0 = [], time.monotonic()
+    results, failed, t0 = [], [], time.monotonic()
     for i, run in enumerate(runs):
         print(f"[{i + 1}/{len(runs)}] {run.name} ({run.episodes} episodes) ...", flush=True)
-        results.append(execute(run, exp, out, args.scale, args.minutes, args.actors))
+        try:
+            results.append(execute(run, exp, out, args.scale, args.minutes, args.actors))
+            outcome = f"eval success {results[-1]['eval']['success_rate']:.3f}"
+        except RuntimeError as exc:  # one failed run must not cost the others: reported, the rest go on
+            failed.append(run.name)
+            outcome = f"FAILED: {exc}"
         done = time.monotonic() - t0
         eta = done / (i + 1) * (len(runs) - i - 1)
-        print(
-            f"  eval success {results[-1]['eval']['success_rate']:.3f}; {done / 60:.1f} min so far, ETA {eta / 60:.1f} min",
-            flush=True,
-        )
+        print(f"  {outcome}; {done / 60:.1f} min so far, ETA {eta / 60:.1f} min", flush=True)
     figure = report(exp, runs, results, out, args.scale)
     print((out / "table.md").read_text())
     print(f"figure {figure}, table {out / 'table.md'}, results {out / 'results.json'}")
-    return 0
+    if failed:
+        print(
+            f"{len(failed)} runs failed (rerun the command to retry them): {', '.join(failed)}",
+            file=sys.stderr,
+        )
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
