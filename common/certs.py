@@ -130,6 +130,12 @@ def certs_main(argv: list[str] | None = None) -> int:
         help="DNS name or IP address of the router in its certificate (repeatable; default localhost, 127.0.0.1)",
     )
     parser.add_argument("--listen", default="tls/0.0.0.0:7447", help="the router's TLS listen endpoint")
+    parser.add_argument(
+        "--config-dir",
+        type=Path,
+        help="the folder the router reads these files from, when not --out (a Kubernetes Secret's mount: "
+        "/etc/asrse3/credentials); router.json5 names its files there",
+    )
     args = parser.parse_args(argv)
     ids = args.actor_ids if args.actor_ids is not None else [str(i) for i in range(args.actors)]
     try:
@@ -138,7 +144,7 @@ def certs_main(argv: list[str] | None = None) -> int:
         raise SecurityError(f"--actor-ids: {exc}") from None
     make_certs(args.out, users, args.router_host or ["localhost", "127.0.0.1"])
     make_passwords(args.out, users)
-    text = router_config_json5(args.out.resolve(), args.run, ids, args.listen)
+    text = router_config_json5(args.config_dir or args.out.resolve(), args.run, ids, args.listen)
     _write(args.out / "router.json5", text.encode(), private=False)
     print(f"asrse3 certs: CA, router and {len(users)} user certificates and passwords in {args.out}")
     print(f"  router: asrse3 router --zenoh-config {args.out / 'router.json5'}")

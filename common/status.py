@@ -146,7 +146,9 @@ def status_main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     cfg, run_dir = _config(args, p)
     t = cfg.transport
-    transport = TransportConfig(mode="client" if t.mode == "client" else "peer", connect=t.connect, listen=[])
+    transport = TransportConfig(
+        mode="client" if t.mode == "client" else "peer", connect=t.connect, listen=[], security=t.security
+    )  # secure profile: as the operator (for_role in collect)
     finished = run_dir is not None and run_dir.summary.is_file()
     try:
         picture = collect(transport, cfg.run.name, args.seconds)

@@ -1,5 +1,7 @@
 """deploy/k8s: the overlays render with `kubectl kustomize`, validate against the Kubernetes schemas, and start
-the same role commands, flags and run config keys as the Slurm batch script (deploy/slurm)."""
+the same role commands, flags and run config keys as the Slurm batch script (deploy/slurm) — the gpu overlay
+with its inference servers and remote actors as `asrse3.sbatch --inference N`, the secure overlay as
+`asrse3.sbatch --inference N --secure DIR`."""
 
 import os
 import shlex
@@ -14,12 +16,17 @@ import pytest
 import yaml
 from conftest import ROOT
 
+from common.certs import certs_main
 from common.config import Config, load_config
 
 K8S = ROOT / "deploy" / "k8s"
 SLURM = ROOT / "deploy" / "slurm"
-ROLES = ("router", "replay", "learner", "actor")
+ROLES = ("router", "replay", "learner", "inference", "actor")
+OVERLAYS = ("cpu", "gpu", "secure")
 CREDENTIALS = "/etc/asrse3/credentials"
+# What each overlay runs: inference servers (and remote actors), the secure profile.
+INFERENCE = {"cpu": False, "gpu": True, "secure": True}
+SECURE = {"cpu": False, "gpu": False, "secure": True}
 # Keys a launcher sets in the run config; every other key is the run's own (deploy/configs/default.yaml).
 DEPLOY_KEYS = {
     "transport.mode",
@@ -29,8 +36,11 @@ DEPLOY_KEYS = {
     "replay.storage_dir",
     "replay.expert_path",
 }
-# Slurm actors keep their summaries and incarnation records in the shared run folder; pods have none.
-ALLOWED_FLAG_DIFFERENCES = {"actor": {"--run-dir"}}
+# Keys an overlay sets beyond those, and the same keys asrse3.sbatch sets for --inference / --secure.
+OVERLAY_KEYS = {"actor.inference", "transport.security.enabled", "transport.security.dir"}
+# Slurm actors and inference servers keep summaries (and actors incarnation records) in the shared run
+# folder; pods have none.
+ALLOWED_FLAG_DIFFERENCES = {"actor": {"--run-dir"}, "inference": {"--run-dir"}}
 
 
 def _render(overlay: str) -> list[dict]:
@@ -45,7 +55,7 @@ def _render(overlay: str) -> list[dict]:
     return [d for d in yaml.safe_load_all(out.stdout) if d]
 
 
-@pytest.fixture(scope="module", params=["cpu", "gpu"])
+@pytest.fixture(scope="module", params=OVERLAYS)
 def rendered(request) -> tuple[str, list[dict]]:
     return request.param, _render(request.param)
 
@@ -91,7 +101,7 @@ def _k8s_commands(docs: list[dict]) -> dict[str, list[str]]:
     return out
 
 
-def _slurm_commands(tmp_path: Path) -> dict[str, list[str]]:
+def _slurm_commands(tmp_path: Path, secure: Path | None) -> dict[str, list[str]]:
     """What deploy/slurm/role.sh runs for each role (with a stand-in asrse3 that records its argv)."""
     home, run = tmp_path / "home", tmp_path / "run"
     (home / ".venv" / "bin").mkdir(parents=True)
@@ -104,6 +114,9 @@ def _slurm_commands(tmp_path: Path) -> dict[str, list[str]]:
         os.environ, ASRSE3_HOME=str(home), ASRSE3_RUN_DIR=str(run), ASRSE3_ROUTER_ENDPOINT="tcp/node1:7447",
         SLURM_PROCID="1", SLURM_STEP_ID="3", SLURM_JOB_ID="9",
     )  # fmt: skip
+    env.pop("ASRSE3_ZENOH_USER", None)
+    if secure is not None:
+        env |= {"ASRSE3_SECURE_DIR": str(secure), "ASRSE3_ROUTER_ENDPOINT": "tls/node1:7447"}
     out = {}
     for role in ROLES:
         subprocess.run(["bash", str(SLURM / "role.sh"), role], env=env, check=True, timeout=30)
@@ -116,9 +129,20 @@ def test_overlays_validate_against_the_kubernetes_schemas(rendered):
     version = kubernetes_validate.latest_version()
     for doc in docs:
         kubernetes_validate.validate(doc, version, strict=True)
-    kinds = sorted((d["kind"], d["metadata"]["name"]) for d in docs)
-    assert [k for k, _ in kinds].count("Deployment") == 3 and ("StatefulSet", "asrse3-replay") in kinds
-    assert {"asrse3-router", "asrse3-replay"} <= set(_by_kind(docs, "Service"))
+    workloads = {
+        (d["kind"], d["metadata"]["name"]) for d in docs if d["kind"] in ("Deployment", "StatefulSet")
+    }
+    want = {
+        ("Deployment", "asrse3-router"),
+        ("StatefulSet", "asrse3-replay"),
+        ("Deployment", "asrse3-learner"),
+    }
+    want.add(("StatefulSet" if SECURE[overlay] else "Deployment", "asrse3-actor"))  # fixed ids when secure
+    if INFERENCE[overlay]:
+        want.add(("StatefulSet", "asrse3-inference"))
+    assert workloads == want
+    services = {"asrse3-router", "asrse3-replay"} | ({"asrse3-inference"} if INFERENCE[overlay] else set())
+    assert set(_by_kind(docs, "Service")) == services | ({"asrse3-actor"} if SECURE[overlay] else set())
     assert set(_by_kind(docs, "PersistentVolumeClaim")) == {"asrse3-learner"}
 
 
@@ -141,12 +165,13 @@ def test_gpu_only_in_the_gpu_overlay_and_volumes_where_state_lives(rendered):
         for name, spec in pods.items()
         for c in spec["containers"]
     }
+    gpu = 1 if overlay != "cpu" else None
     assert gpus == {
         "asrse3-router": None,
         "asrse3-replay": None,
         "asrse3-actor": None,
-        "asrse3-learner": 1 if overlay == "gpu" else None,
-    }
+        "asrse3-learner": gpu,
+    } | ({"asrse3-inference": gpu} if INFERENCE[overlay] else {})
     cfg = _config(docs)
     replay = _by_kind(docs, "StatefulSet")["asrse3-replay"]
     (claim,) = replay["spec"]["volumeClaimTemplates"]
@@ -164,6 +189,9 @@ def test_gpu_only_in_the_gpu_overlay_and_volumes_where_state_lives(rendered):
         (vol,) = [v for v in spec["volumes"] if "secret" in v]
         role = name.removeprefix("asrse3-")
         assert vol["secret"]["secretName"] == f"asrse3-credentials-{role}"
+        assert vol["secret"].get("optional", False) is not SECURE[overlay], "required in the secure overlay"
+        env = [e["name"] for c in spec["containers"] for e in c.get("env", [])]
+        assert "ASRSE3_ZENOH_USER" not in env, "each role picks its own user (common.security.role_user)"
         assert any(
             m["mountPath"] == CREDENTIALS and m["name"] == vol["name"]
             for m in spec["containers"][0]["volumeMounts"]
@@ -194,31 +222,90 @@ def _differing(cfg) -> set[str]:
     return {k for k, v in _flat(cfg.to_dict()).items() if default[k] != v}
 
 
+def _slurm_config(tmp_path: Path, overlay: str, secrets: Path | None) -> Config:
+    """The run config asrse3.sbatch writes for the Slurm counterpart of ``overlay``."""
+    scheme = "tls" if secrets else "tcp"
+    argv = [sys.executable, str(SLURM / "prepare_run.py"), "--run-dir", str(tmp_path / "run2"),
+            "--router", f"{scheme}/node1:7447", "--config", str(ROOT / "deploy" / "configs" / "default.yaml"),
+            "--inference", "1" if INFERENCE[overlay] else "0"]  # fmt: skip
+    if secrets:
+        argv += ["--secure", str(secrets), "--actors", "2"]
+    made = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+    assert made.returncode == 0, made.stderr
+    return load_config(tmp_path / "run2" / "config.yaml")
+
+
+def _secrets(tmp_path: Path) -> Path:
+    """``asrse3 certs`` output as the Kubernetes Secrets hold it: router.json5 names files in the mount."""
+    out = tmp_path / "secrets"
+    assert certs_main(["--out", str(out), "--actors", "2", "--router-host", "asrse3-router",
+                       "--config-dir", CREDENTIALS]) == 0  # fmt: skip
+    return out
+
+
 def test_same_role_commands_flags_and_config_keys_as_the_slurm_script(rendered, tmp_path):
     overlay, docs = rendered
+    secrets = _secrets(tmp_path) if SECURE[overlay] else None
     k8s = _k8s_commands(docs)
-    slurm = _slurm_commands(tmp_path)
-    assert set(k8s) == set(slurm) == set(ROLES)
-    for role in ROLES:
+    slurm = _slurm_commands(tmp_path, secrets)
+    roles = {r for r in ROLES if r != "inference" or INFERENCE[overlay]}
+    assert set(k8s) == roles
+    for role in roles:
         assert _flags(k8s[role]) ^ _flags(slurm[role]) == ALLOWED_FLAG_DIFFERENCES.get(role, set()), role
     assert k8s["actor"][k8s["actor"].index("--incarnation") + 1] == "auto"
     assert slurm["actor"][slurm["actor"].index("--incarnation") + 1] == "auto"
     assert slurm["actor"][slurm["actor"].index("--id") + 1] == "1", "the Slurm task rank"
-    assert k8s["actor"][k8s["actor"].index("--id") + 1] == "auto", "a liveliness claim in a Deployment"
+    ordinal = "${HOSTNAME##*-}"  # a StatefulSet pod's ordinal: fixed ids for per-actor users
+    assert k8s["actor"][k8s["actor"].index("--id") + 1] == (ordinal if SECURE[overlay] else "auto")
+    if INFERENCE[overlay]:
+        assert k8s["inference"][k8s["inference"].index("--id") + 1] == ordinal
+        assert slurm["inference"][slurm["inference"].index("--id") + 1] == "1", "the Slurm task rank"
     # one run config: the launchers change only the keys they own, and both make every role a router client
-    k8s_cfg = _config(docs)
-    made = subprocess.run(
-        [sys.executable, str(SLURM / "prepare_run.py"), "--run-dir", str(tmp_path / "run2"),
-         "--router", "tcp/node1:7447", "--config", str(ROOT / "deploy" / "configs" / "default.yaml")],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
-    assert made.returncode == 0, made.stderr
-    slurm_cfg = load_config(tmp_path / "run2" / "config.yaml")
-    assert _differing(k8s_cfg) <= DEPLOY_KEYS and _differing(slurm_cfg) <= DEPLOY_KEYS
+    k8s_cfg, slurm_cfg = _config(docs), _slurm_config(tmp_path, overlay, secrets)
+    owned = DEPLOY_KEYS | OVERLAY_KEYS
+    assert _differing(k8s_cfg) <= owned and _differing(slurm_cfg) <= owned
     assert k8s_cfg.transport.mode == slurm_cfg.transport.mode == "client"
+    assert (
+        k8s_cfg.actor.inference == slurm_cfg.actor.inference == ("remote" if INFERENCE[overlay] else "local")
+    )
+    k8s_sec, slurm_sec = k8s_cfg.transport.security, slurm_cfg.transport.security
+    assert k8s_sec.enabled == slurm_sec.enabled == SECURE[overlay]
+    assert k8s_sec.user == slurm_sec.user == "", "no per-process user: each role picks its own"
+    scheme = "tls" if SECURE[overlay] else "tcp"
     service = _by_kind(docs, "Service")["asrse3-router"]
-    assert k8s_cfg.transport.connect == [f"tcp/asrse3-router:{service['spec']['ports'][0]['port']}"]
-    assert k8s["router"][-1].endswith(":7447") and slurm["router"][-1] == "tcp/node1:7447"
-    assert slurm_cfg.transport.connect == ["tcp/node1:7447"]
+    assert k8s_cfg.transport.connect == [f"{scheme}/asrse3-router:{service['spec']['ports'][0]['port']}"]
+    assert slurm_cfg.transport.connect == [f"{scheme}/node1:7447"]
     for cfg in (k8s_cfg, slurm_cfg):
         assert cfg.replay.storage_dir and cfg.replay.expert_path
+    if not SECURE[overlay]:
+        assert k8s["router"][-1].endswith(":7447") and slurm["router"][-1] == "tcp/node1:7447"
+        return
+    # secure: the router runs router.json5 from the credentials; every role reads its files from security.dir
+    assert k8s["router"][1:] == ["router", "--zenoh-config", f"{k8s_sec.dir}/router.json5"]
+    assert slurm["router"][1:] == ["router", "--zenoh-config", f"{slurm_sec.dir}/router.json5"]
+    assert k8s_sec.dir == CREDENTIALS and slurm_sec.dir == str(secrets)
+    router_json = (secrets / "router.json5").read_text()
+    assert f'"{CREDENTIALS}/users.txt"' in router_json and str(secrets) not in router_json
+
+
+def test_the_slurm_secure_path_refuses_incomplete_credentials(tmp_path):
+    """asrse3.sbatch --secure checks the folder before any role starts: each user's files and the port."""
+    secrets = tmp_path / "secrets"
+    assert certs_main(["--out", str(secrets), "--actors", "1", "--listen", "tls/0.0.0.0:7447"]) == 0
+
+    def prepare(*extra: str) -> subprocess.CompletedProcess:
+        argv = [sys.executable, str(SLURM / "prepare_run.py"), "--run-dir", str(tmp_path / "run"),
+                "--config", str(ROOT / "deploy" / "configs" / "default.yaml"), *extra]  # fmt: skip
+        return subprocess.run(argv, capture_output=True, text=True, timeout=60)
+
+    made = prepare("--router", "tls/n:7447", "--secure", str(secrets), "--actors", "2", "--inference", "1")
+    assert made.returncode == 2 and "actor-1.pem" in made.stderr and "asrse3 certs" in made.stderr
+    made = prepare("--router", "tls/n:7448", "--secure", str(secrets), "--actors", "1")
+    assert made.returncode == 2 and "not port 7448" in made.stderr
+    made = prepare("--router", "tcp/n:7447", "--secure", str(secrets), "--actors", "1")
+    assert made.returncode == 2 and "tls/ router" in made.stderr
+    made = prepare("--router", "tcp/n:7447", "--set", "actor.inference=remote")
+    assert made.returncode == 2 and "--inference N" in made.stderr
+    assert prepare("--router", "tls/n:7447", "--secure", str(secrets), "--actors", "1").returncode == 0
+    made = prepare("--router", "tcp/n:7447")  # resubmitted without --secure: the run is a secure one
+    assert made.returncode == 2 and f"--secure {secrets}" in made.stderr

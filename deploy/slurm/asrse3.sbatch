@@ -13,7 +13,10 @@
 #
 # Options (after the script name): --run-dir D (required), --config C (first submission), --expert F,
 # --actors N (default: the tasks of the actor component), --minutes M (budget; 0: until the actors'
-# episodes, the learner's steps, scancel or the time limit), --port P (router, default 7447), --set K=V.
+# episodes, the learner's steps, scancel or the time limit), --port P (router, default 7447), --set K=V,
+# --inference N (inference servers beside the learner, on its GPU; N > 0 makes the actors remote; default 0),
+# --secure DIR (the secure profile, docs/security.md: DIR from `asrse3 certs` on shared storage, with the
+# router node's name or address as --router-host; the router then runs DIR/router.json5, TLS only).
 # Resubmitting with the same --run-dir continues the run. Restarts: ASRSE3_RESTARTS per role (default 5).
 set -uo pipefail
 
@@ -21,7 +24,7 @@ die() {
   echo "asrse3.sbatch: $*" >&2
   exit 2
 }
-run_dir="" config="" expert="" actors="" minutes=0 port=7447 sets=()
+run_dir="" config="" expert="" actors="" minutes=0 port=7447 sets=() inference=0 secure=""
 while [ $# -gt 0 ]; do
   case $1 in
     --run-dir) run_dir=$2 ;;
@@ -31,6 +34,8 @@ while [ $# -gt 0 ]; do
     --minutes) minutes=$2 ;;
     --port) port=$2 ;;
     --set) sets+=(--set "$2") ;;
+    --inference) inference=$2 ;;
+    --secure) secure=$2 ;;
     *) die "unknown option '$1' (see the header of this script)" ;;
   esac
   shift 2 || die "option '$1' needs a value"
@@ -56,15 +61,22 @@ actors=${actors:-$tasks}
 over=()
 [ "$actors" -gt "$tasks" ] && over=(--overcommit)
 addr=${ASRSE3_ROUTER_ADDR:-$(scontrol show node "$head" | sed -n 's/.*NodeAddr=\([^ ]*\).*/\1/p')}
-export ASRSE3_ROUTER_ENDPOINT=tcp/${addr:-$head}:$port
-opts=(--run-dir "$ASRSE3_RUN_DIR" --router "$ASRSE3_ROUTER_ENDPOINT" "${sets[@]}")
+scheme=tcp
+if [ -n "$secure" ]; then
+  [ -d "$secure" ] || die "--secure $secure is not a folder (make it with asrse3 certs, docs/security.md)"
+  export ASRSE3_SECURE_DIR=$(cd "$secure" && pwd) # role.sh starts the router with its router.json5
+  scheme=tls
+fi
+export ASRSE3_ROUTER_ENDPOINT=$scheme/${addr:-$head}:$port
+opts=(--run-dir "$ASRSE3_RUN_DIR" --router "$ASRSE3_ROUTER_ENDPOINT" --inference "$inference" "${sets[@]}")
+[ -n "$secure" ] && opts+=(--secure "$ASRSE3_SECURE_DIR" --actors "$actors")
 [ -n "$config" ] && opts+=(--config "$config")
 [ -n "$expert" ] && opts+=(--expert "$expert")
 expert=$("$ASRSE3_HOME/.venv/bin/python" "$here/prepare_run.py" "${opts[@]}") || die "no run config written"
 mkdir -p "$ASRSE3_RUN_DIR/logs" "$ASRSE3_RUN_DIR/slurm"
 stopfile=$ASRSE3_RUN_DIR/slurm/stop
 rm -f "$stopfile"
-echo "asrse3.sbatch: job $SLURM_JOB_ID, run $ASRSE3_RUN_DIR, router $ASRSE3_ROUTER_ENDPOINT on $head, $actors actors"
+echo "asrse3.sbatch: job $SLURM_JOB_ID, run $ASRSE3_RUN_DIR, router $ASRSE3_ROUTER_ENDPOINT on $head, $actors actors, $inference inference servers"
 
 if [ ! -f "$expert" ]; then
   echo "asrse3.sbatch: making the expert dataset $expert"
@@ -85,6 +97,12 @@ service replay
 replay_pid=$!
 service learner
 learner_pid=$!
+inference_pid=""
+if [ "$inference" -gt 0 ]; then # one step of N servers on the learner's node (its GPU); ids = task ranks
+  srun "${svc[@]}" --overlap -N1 -n "$inference" --overcommit -w "$head" --kill-on-bad-exit=0 \
+    --job-name=inference "$here/role.sh" inference &
+  inference_pid=$!
+fi
 
 actors_step() { # one step of N actor tasks; a step that dies (scancel, node failure) is started again
   local tries=0 rc
@@ -124,6 +142,8 @@ while [ -z "$reason" ]; do
     reason="learner finished (exit $rc)" failed=$rc
   elif ended "$replay_pid"; then
     reason="replay ended (exit $rc)" failed=1
+  elif [ -n "$inference_pid" ] && ended "$inference_pid"; then
+    reason="inference ended (exit $rc)" failed=1
   fi
 done
 echo "asrse3.sbatch: stopping: $reason"
@@ -153,6 +173,7 @@ stop_joined() { # SIGTERM to the actors of actors.sbatch jobs that joined this r
 touch "$stopfile"
 stop_step actors # actors flush first, the learner checkpoints, then the rest
 stop_joined
+stop_step inference 15 # it holds no state
 stop_step learner
 stop_step replay
 stop_step router 15 # it holds no state

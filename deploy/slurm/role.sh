@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One asrse3 role inside a Slurm task (started by asrse3.sbatch / actors.sbatch through srun; docs/cluster.md).
 #
-#   role.sh router|replay|learner|actor
+#   role.sh router|replay|learner|inference|actor
 #
 # Runs `asrse3 <role>` with the run folder's config and restarts it when it fails, up to ASRSE3_RESTARTS
 # times (default 5), until the job is stopping ($ASRSE3_RUN_DIR/slurm/stop exists). A clean exit (0) or
@@ -9,25 +9,40 @@
 # $ASRSE3_RUN_DIR/logs/<role>.log (actors: actor-<id>.log).
 #   actor:   id = ASRSE3_ACTOR_ID_BASE (default 0) + SLURM_PROCID (the task rank), incarnation auto
 #            (Unix time in ms, above the last one this id had in the run folder: common/identity.py)
+#   inference: id = SLURM_PROCID (servers of one step on the learner's node)
 #   learner: --resume <run dir>/learner.ckpt when it exists (a restart or a resubmitted job continues)
-#   router:  listens on ASRSE3_ROUTER_ENDPOINT (tcp/<this node's address>:<port>)
+#   router:  listens on ASRSE3_ROUTER_ENDPOINT (tcp/<this node's address>:<port>); in the secure profile
+#            (ASRSE3_SECURE_DIR, from asrse3.sbatch --secure) as configured in its router.json5 (TLS, ACL)
+# In the secure profile each role authenticates as its own user (replay, learner, inference, actor-<id>),
+# picked by the role itself; passwords come from files in the run config's transport.security.dir.
 set -uo pipefail
-role=${1:?usage: role.sh router|replay|learner|actor}
+role=${1:?usage: role.sh router|replay|learner|inference|actor}
 : "${ASRSE3_HOME:?set by asrse3.sbatch}" "${ASRSE3_RUN_DIR:?set by asrse3.sbatch}"
 run=$ASRSE3_RUN_DIR
 config=$run/config.yaml
 budget=${ASRSE3_RESTARTS:-5}
 name=$role
 case $role in
-  router) args=(--listen "${ASRSE3_ROUTER_ENDPOINT:?set by asrse3.sbatch}") ;;
+  router)
+    if [ -n "${ASRSE3_SECURE_DIR:-}" ]; then
+      args=(--zenoh-config "$ASRSE3_SECURE_DIR/router.json5")
+    else
+      args=(--listen "${ASRSE3_ROUTER_ENDPOINT:?set by asrse3.sbatch}")
+    fi
+    ;;
   replay) args=(--config "$config") ;;
   learner) args=(--config "$config" --run-dir "$run") ;;
+  inference)
+    id=${SLURM_PROCID:?inference servers run as srun tasks}
+    name=inference-$id
+    args=(--config "$config" --run-dir "$run" --id "$id")
+    ;;
   actor)
     id=$((${ASRSE3_ACTOR_ID_BASE:-0} + ${SLURM_PROCID:?actors run as srun tasks}))
     name=actor-$id
     args=(--config "$config" --run-dir "$run" --id "$id" --incarnation auto)
     ;;
-  *) echo "role.sh: unknown role '$role' (router, replay, learner or actor)" >&2; exit 2 ;;
+  *) echo "role.sh: unknown role '$role' (router, replay, learner, inference or actor)" >&2; exit 2 ;;
 esac
 mkdir -p "$run/logs"
 exec >>"$run/logs/$name.log" 2>&1

@@ -34,8 +34,6 @@ spec:
             - |
               if [ -f /var/lib/asrse3/run/learner.ckpt ]; then set -- --resume /var/lib/asrse3/run/learner.ckpt; fi
               exec asrse3 learner --config /etc/asrse3/config/config.yaml --run-dir /var/lib/asrse3/run "$@"
-          env:
-            - {name: ASRSE3_ZENOH_USER, value: learner}
           resources:
             requests: {cpu: "2", memory: 4Gi}
           securityContext:

@@ -38,8 +38,6 @@ spec:
           image: asrse3
           command: ["asrse3", "replay"]
           args: ["--config", "/etc/asrse3/config/config.yaml"]
-          env:
-            - {name: ASRSE3_ZENOH_USER, value: replay}
           resources:
             requests: {cpu: "1", memory: 4Gi}
           securityContext: *restricted
