@@ -32,6 +32,7 @@ __all__ = [
     "run_cli",
     "start_cli",
     "tiny_config",
+    "train_command",
 ]
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,6 +48,16 @@ def tiny_config(*overrides: str) -> Config:
 def cli_command(*args: str) -> list[str]:
     """The command line of ``asrse3 ARGS...`` run with this interpreter (no installed script needed)."""
     return [sys.executable, "-m", "common.cli", *args]
+
+
+def train_command(run_dir: Path, expert: Path, *args: str, sets: tuple[str, ...] = ()) -> list[str]:
+    """The command line of ``asrse3 train`` over the default config and ``expert`` into ``run_dir``, with the
+    small model (``model.width=0.125``), then ``args`` and a ``--set`` for each of ``sets``."""
+    config = str(ROOT / "deploy/configs/default.yaml")
+    cmd = cli_command("train", "--config", config, "--expert", str(expert), "--run-dir", str(run_dir), *args)
+    for setting in ("model.width=0.125", *sets):
+        cmd += ["--set", setting]
+    return cmd
 
 
 def _cli_env() -> dict[str, str]:

@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from conftest import ROOT
+from conftest import ROOT, train_command
 
 from common.rundir import RunDir
 
@@ -45,13 +45,15 @@ def _actor_pids(run_dir: Path, actor_id: int) -> list[int]:
 
 def test_train_runs_restarts_an_actor_and_stops_on_budget(tmp_path, expert_file):
     run_dir = tmp_path / "run"
-    cmd = [
-        sys.executable, "-m", "common.cli", "train", "--config", str(ROOT / "deploy/configs/default.yaml"),
-        "--expert", str(expert_file), "--actors", "2", "--minutes", "1.5", "--run-dir", str(run_dir), "--json",
-        "--set", "run.name=ci-train", "--set", "model.width=0.125", "--set", "learner.pretrain_steps=6",
-        "--set", "learner.weights_every=2", "--set", "learner.target_update=4", "--set", "learner.batch_size=8",
-        "--set", "replay.min_size=8",
-    ]  # fmt: skip
+    sets = (
+        "run.name=ci-train",
+        "learner.pretrain_steps=6",
+        "learner.weights_every=2",
+        "learner.target_update=4",
+        "learner.batch_size=8",
+        "replay.min_size=8",
+    )
+    cmd = train_command(run_dir, expert_file, "--actors", "2", "--minutes", "1.5", "--json", sets=sets)
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline, picture = time.monotonic() + 90, {"alive": []}
@@ -95,11 +97,9 @@ def test_train_runs_restarts_an_actor_and_stops_on_budget(tmp_path, expert_file)
 
 def test_roles_die_with_a_killed_supervisor(tmp_path, expert_file):
     run_dir = tmp_path / "run"
-    cmd = [
-        sys.executable, "-m", "common.cli", "train", "--config", str(ROOT / "deploy/configs/default.yaml"),
-        "--expert", str(expert_file), "--actors", "1", "--minutes", "5", "--run-dir", str(run_dir),
-        "--set", "run.name=ci-orphans", "--set", "model.width=0.125",
-    ]  # fmt: skip
+    cmd = train_command(
+        run_dir, expert_file, "--actors", "1", "--minutes", "5", sets=("run.name=ci-orphans",)
+    )
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and len(_role_pids(run_dir)) < 3:
@@ -120,13 +120,15 @@ def test_rerun_in_the_same_folder_continues_the_run(tmp_path, expert_file):
     run_dir = tmp_path / "run"
     # self-play starts after pretraining (a short one here), and each run stops after 3 self-play episodes, so
     # both runs add self-play data however slowly the roles start on a busy machine
-    cmd = [
-        sys.executable, "-m", "common.cli", "train", "--config", str(ROOT / "deploy/configs/default.yaml"),
-        "--expert", str(expert_file), "--actors", "1", "--episodes", "3", "--minutes", "3", "--run-dir",
-        str(run_dir), "--json",
-        "--set", "run.name=ci-rerun", "--set", "model.width=0.125", "--set", "learner.batch_size=8",
-        "--set", "learner.checkpoint_seconds=5", "--set", "learner.pretrain_steps=6",
-    ]  # fmt: skip
+    sets = (
+        "run.name=ci-rerun",
+        "learner.batch_size=8",
+        "learner.checkpoint_seconds=5",
+        "learner.pretrain_steps=6",
+    )
+    cmd = train_command(
+        run_dir, expert_file, "--actors", "1", "--episodes", "3", "--minutes", "3", "--json", sets=sets
+    )
     first = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert first.returncode == 0, first.stderr[-3000:]
     before = json.loads(RunDir(run_dir).summary.read_text())
