@@ -30,7 +30,6 @@ import logging
 import math
 import os
 import re
-import signal
 import sys
 import threading
 import time
@@ -38,7 +37,8 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-from common.cli import add_config_args, command, load_args_config
+from common.cli import add_config_args, command, load_args_config, setup_logging
+from common.rundir import RunDir
 
 log = logging.getLogger(__name__)
 
@@ -188,7 +188,7 @@ def open_recorder(cfg: Any, run_root: str | Path) -> MetricsRecorder:
     from common.viz import Viz
 
     viz = Viz(cfg.viz, cfg.run.name, "supervisor") if cfg.viz.enabled else None
-    return MetricsRecorder(Path(run_root) / "metrics", cfg.run.success_window, viz=viz)
+    return MetricsRecorder(RunDir(run_root).metrics, cfg.run.success_window, viz=viz)
 
 
 def finish(recorder: MetricsRecorder, run_root: str | Path, window: int) -> None:
@@ -223,6 +223,7 @@ def subscribe(session: Any, keys: Any, recorder: MetricsRecorder) -> Any:
 def metrics_main(argv: list[str] | None = None) -> int:
     """``asrse3 metrics``: record a run's stats into ``<run dir>/metrics`` until Ctrl-C or SIGTERM."""
     from common.keys import Keys
+    from common.runtime import Stop, install_stop_signals
     from common.security import for_role
     from common.transport import open_session
 
@@ -236,10 +237,9 @@ def metrics_main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=0.0, help="stop after this long (default: until stopped)")
     args = p.parse_args(argv)
     cfg = load_args_config(args)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    recorder = MetricsRecorder(Path(args.run_dir) / "metrics", cfg.run.success_window)
+    setup_logging()
+    stop = install_stop_signals(Stop())
+    recorder = MetricsRecorder(RunDir(args.run_dir).metrics, cfg.run.success_window)
     session = open_session(for_role(cfg.transport, "operator"))
     sub = subscribe(session, Keys(cfg.run.name), recorder)
     print(f"asrse3 metrics: recording run '{cfg.run.name}' into {recorder.dir}", flush=True)

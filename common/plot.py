@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import sys
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,11 +25,12 @@ import numpy as np
 
 from common.cli import command
 from common.episodes import moving_average, read_episodes
+from common.errors import UsageError
 from common.metrics import CSV_FIELDS, CSV_NAME
+from common.rundir import RunDir
 
 FIGURES = ("success.png", "losses.png", "throughput.png")
-EPISODES_NAME = "episodes.csv"
-GAP_MINUTES = 0.5  # no rate for this long: the run was not running (stats come every second)  # common.episodes' per-episode records in the run folder
+GAP_MINUTES = 0.5  # no rate for this long: the run was not running (stats come every second)
 
 
 @dataclass
@@ -78,11 +78,11 @@ def read_scalars(path: Path) -> dict[str, Series]:
 
 def load_run(root: str | Path) -> RunData:
     """A run folder's scalars and per-episode successes; ValueError when it has neither."""
-    root = Path(root)
-    csv_path = root / "metrics" / CSV_NAME
+    run_dir = RunDir(root)
+    root, csv_path = run_dir.root, run_dir.metrics / CSV_NAME
     scalars = read_scalars(csv_path) if csv_path.is_file() else {}
-    if (root / EPISODES_NAME).is_file():
-        success = read_episodes(root / EPISODES_NAME)["success"].astype(np.float64)
+    if run_dir.episodes.is_file():
+        success = read_episodes(run_dir.episodes)["success"].astype(np.float64)
     elif "actor/success" in scalars:
         s = scalars["actor/success"]
         success = s.value[np.argsort(s.step, kind="stable")]
@@ -90,7 +90,7 @@ def load_run(root: str | Path) -> RunData:
         success = np.zeros(0)
     if not scalars and not len(success):
         raise ValueError(
-            f"'{root}' holds no metrics ({csv_path} nor {root / EPISODES_NAME}); is it a run folder?"
+            f"'{root}' holds no metrics ({csv_path} nor {run_dir.episodes}); is it a run folder?"
         )
     return RunData(root.resolve().name, root, success, scalars)
 
@@ -204,11 +204,10 @@ def plot_main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.window < 1:
         p.error(f"--window must be >= 1, got {args.window}")
-    out = args.out or (Path(args.runs[0]) / "metrics" if len(args.runs) == 1 else Path("plots"))
+    out = args.out or (RunDir(args.runs[0]).metrics if len(args.runs) == 1 else Path("plots"))
     try:
         paths = plot_runs(args.runs, out, args.window)
     except (OSError, ValueError) as exc:
-        print(f"asrse3 plot: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(str(exc)) from exc
     print("\n".join(str(p) for p in paths))
     return 0
