@@ -25,6 +25,7 @@ import argparse
 import json
 import subprocess
 import sys
+import textwrap
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -274,7 +275,7 @@ def plot(exp: Experiment, data: dict[tuple[str, str], np.ndarray], path: Path, w
             if c is None:
                 continue
             x = np.arange(1, c.shape[1] + 1)
-            ax.plot(x, c.mean(axis=0), label=f"{alg.label} ({len(c)} seeds)")
+            ax.plot(x, c.mean(axis=0), label=f"{alg.label} ({len(c)} seed{'s' if len(c) > 1 else ''})")
             ax.fill_between(x, c.min(axis=0), c.max(axis=0), alpha=0.2)
         ax.set(
             title=task.upper(),
@@ -284,7 +285,7 @@ def plot(exp: Experiment, data: dict[tuple[str, str], np.ndarray], path: Path, w
         )
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    fig.suptitle(exp.title, fontsize=9)
+    fig.suptitle(textwrap.fill(exp.title, 55 * len(exp.tasks)), fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
