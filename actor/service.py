@@ -10,7 +10,8 @@ In the actor, *policy* means how actions are chosen, one of ``POLICIES``:
   while the learner is still pretraining it logs that and publishes ``waiting: pretrain`` stats) before the
   first step, then takes the newest broadcast on ``weights`` between env steps: the subscription is a
   RingChannel(1), so the zenoh callback never blocks and stale versions are simply overwritten. ε follows
-  ``actor.policy.epsilon_at``.
+  ``actor.policy.epsilon_at`` at the run's self-play episode count (``actor.schedule.RunEpisodes``: the
+  replay's, so a restarted actor continues the schedule; read before the first episode when ε varies).
   With ``actor.inference: remote`` the actor holds no networks and no weights: ``actor.remote.RemotePolicy``
   asks an inference server for each greedy action (ε stays here); when no server answers after the
   retries the episode is dropped (counted in ``dropped``), never finished with a guessed action.
