@@ -19,6 +19,9 @@ from pathlib import Path
 
 from report import OUT, print_machine, write_json
 
+from common.cli import add_config_args
+from common.rundir import RunDir
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -52,8 +55,8 @@ def run(config: str, expert: Path, actors: int, minutes: float, extra: list[str]
     t0 = time.monotonic()
     subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
     wall = time.monotonic() - t0
-    summary = json.loads((run_dir / "summary.json").read_text())
-    finals = [json.loads(p.read_text()) for p in sorted((run_dir / "actors").glob("actor-*.json"))]
+    summary = json.loads(RunDir(run_dir).summary.read_text())
+    finals = [json.loads(p.read_text()) for p in sorted(RunDir(run_dir).actors.glob("actor-*.json"))]
     steps = sum(f.get("steps", 0) for f in finals)
     learner = summary["learner"]
     return {
@@ -105,11 +108,11 @@ def plot(result: dict, path: Path) -> list[tuple[float, int, float]]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="deploy/configs/default.yaml")
+    add_config_args(ap)
+    ap.set_defaults(config="deploy/configs/default.yaml")
     ap.add_argument("--minutes", type=float, default=5.0)
     ap.add_argument("--actors", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--transitions", type=int, default=2000)
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     info = print_machine()

@@ -30,6 +30,7 @@ import torch
 from report import print_machine, write_json
 
 from common.config import Config
+from common.rundir import RunDir
 
 
 def actor_mode(cfg: Config, steps: int, every: int, out: Path | None, seed: int) -> dict:
@@ -42,7 +43,7 @@ def actor_mode(cfg: Config, steps: int, every: int, out: Path | None, seed: int)
     on = out is not None
     viz_cfg = dataclasses.replace(cfg.viz, enabled=on, save=str(out / "run.rrd") if on else "", every=every)
     viz = Viz(viz_cfg, cfg.run.name, "actor", 0, grid=grid_from_config(cfg.env))
-    recorder = MetricsRecorder(out / "metrics") if on else None
+    recorder = MetricsRecorder(RunDir(out).metrics) if on else None
     torch.manual_seed(seed)  # the same weights, hence the same episodes, in every mode
     policy = ActorPolicy(cfg)
     policy.load_state(policy.chain.weights(), version=1)
@@ -104,7 +105,7 @@ def learner_mode(cfg: Config, steps: int, out: Path | None, seed: int) -> dict:
     on = out is not None
     viz_cfg = dataclasses.replace(cfg.viz, enabled=on, save=str(out / "run.rrd") if on else "")
     viz = Viz(viz_cfg, cfg.run.name, "learner", 0, grid=grid_from_config(cfg.env))
-    recorder = MetricsRecorder(out / "metrics") if on else None
+    recorder = MetricsRecorder(RunDir(out).metrics) if on else None
     torch.manual_seed(seed)
     agent = Agent(cfg)
     rng = np.random.default_rng(seed)

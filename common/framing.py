@@ -50,6 +50,23 @@ def fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+def replace_file(path: str | Path, *parts: bytes) -> None:
+    """Write ``parts`` to ``path`` atomically and durably: a reader (or a crash) sees the old file or the new
+    one, never a torn mix. The temporary file is per process, so two writers never share it."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            for part in parts:
+                f.write(part)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    fsync_dir(path.parent)
+
+
 @dataclass(frozen=True)
 class Preamble:
     """The file preamble of one format: ``what`` names the format in errors (e.g. "an expert dataset")."""

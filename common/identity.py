@@ -31,7 +31,9 @@ from pathlib import Path
 from typing import Any
 
 from common.errors import UsageError
+from common.framing import replace_file
 from common.keys import Keys
+from common.rundir import RunDir
 
 log = logging.getLogger(__name__)
 
@@ -70,16 +72,12 @@ def _non_negative(value: str, flag: str) -> int:
     return n
 
 
-def _incarnation_file(run_dir: Path, actor_id: int) -> Path:
-    return run_dir / "actors" / f"incarnation-{actor_id}"
-
-
 def next_incarnation(actor_id: int, run_dir: str | Path | None = None, now_ms: int | None = None) -> int:
     """Unix time in ms, above the last incarnation of ``actor_id`` recorded in ``run_dir`` (then recorded)."""
     value = int(time.time() * 1000) if now_ms is None else int(now_ms)
     if run_dir is None:
         return value
-    path = _incarnation_file(Path(run_dir), actor_id)
+    path = RunDir(run_dir).actor_incarnation(actor_id)
     try:
         value = max(value, int(path.read_text().strip()) + 1)
     except FileNotFoundError:
@@ -89,9 +87,7 @@ def next_incarnation(actor_id: int, run_dir: str | Path | None = None, now_ms: i
     if value > MAX_INCARNATION:
         raise IdentityError(f"{path} holds an incarnation near 2^53; delete the file to start again")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(f"{value}\n")
-    os.replace(tmp, path)
+    replace_file(path, f"{value}\n".encode())
     return value
 
 
@@ -112,8 +108,7 @@ def _held_ids(session: Any, keys: Keys, timeout: float) -> tuple[set[int], dict[
     held: set[int] = set()
     claims: dict[int, set[str]] = {}
     for role in ("actor", CLAIM_ROLE):
-        pattern = f"{keys.prefix}/alive/{role}/*"
-        for reply in session.liveliness().get(pattern, timeout=timeout):
+        for reply in session.liveliness().get(keys.alive_of(role), timeout=timeout):
             if reply.ok is None:
                 continue
             ident, _, nonce = Keys.last_chunk(str(reply.ok.key_expr)).partition(".")

@@ -28,7 +28,6 @@ import csv
 import json
 import logging
 import math
-import os
 import re
 import sys
 import threading
@@ -38,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from common.cli import add_config_args, command, load_args_config, setup_logging
+from common.framing import replace_file
 from common.rundir import RunDir
 
 log = logging.getLogger(__name__)
@@ -163,9 +163,7 @@ class MetricsRecorder:
             "learner_step": self.learner_step,
             "learner_version": self.learner_version,
         }
-        tmp = self.dir / f"{STATE_NAME}.tmp"
-        tmp.write_text(json.dumps(state))
-        os.replace(tmp, self.dir / STATE_NAME)
+        replace_file(self.dir / STATE_NAME, json.dumps(state).encode())
         self._last_flush = time.monotonic()
 
     def flush(self) -> None:

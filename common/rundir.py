@@ -70,6 +70,14 @@ class RunDir:
         """The summary an actor incarnation leaves when it stops."""
         return self.actors / f"actor-{check_chunk(str(actor), 'actor id')}.{int(incarnation)}.json"
 
+    def expert_dataset(self, task: str, action_space: str, transitions: int) -> Path:
+        """Where a cluster launcher keeps the run's expert dataset when the config names none."""
+        return self.root / "expert" / f"{task}-{action_space}-{int(transitions)}.expert"
+
+    def actor_incarnation(self, actor_id: int) -> Path:
+        """The last incarnation ``--incarnation auto`` gave ``actor_id`` (``common.identity``)."""
+        return self.actors / f"incarnation-{int(actor_id)}"
+
     @property
     def incarnations(self) -> Path:
         """The supervisor's last incarnation per actor, so a continued run starts past them."""

@@ -38,6 +38,7 @@ from common.cli import EXIT_USAGE, ROLE_CHECKS, add_config_args, command, resolv
 from common.config import Config, load_config
 from common.episodes import read_episodes, success_curve
 from common.errors import UsageError
+from common.framing import replace_file
 from common.keys import Keys
 from common.metrics import finish, open_recorder
 from common.progress import Progress
@@ -322,10 +323,7 @@ class Supervisor:
         role.start(self._extra(role))
         if role in self.actors:
             self.incarnations[role.name] = role.incarnation
-            path = self.run_dir.incarnations
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(self.incarnations))
-            os.replace(tmp, path)
+            replace_file(self.run_dir.incarnations, json.dumps(self.incarnations).encode())
 
     def _give_up(self, role: Role, code: int, why: str) -> None:
         """Stop the run because ``role`` cannot go on; its log's last lines say why."""

@@ -16,7 +16,6 @@ never a torn one. Every problem on reading raises ``CheckpointError`` naming the
 from __future__ import annotations
 
 import io
-import os
 import time
 import zlib
 from dataclasses import asdict, dataclass, field
@@ -27,7 +26,7 @@ import torch
 
 from common.config import Config
 from common.errors import Asrse3Error
-from common.framing import FramingError, Preamble, fsync_dir, require_file
+from common.framing import FramingError, Preamble, replace_file, require_file
 from learner.networks import arch_hash, net_spec
 
 MAGIC = b"ASRSE3CK"
@@ -99,17 +98,7 @@ def save_checkpoint(
         "payload_bytes": len(payload),
         "payload_crc": zlib.crc32(payload),
     }
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(PREAMBLE.pack(header))
-            f.write(payload)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    fsync_dir(path.parent)
+    replace_file(path, PREAMBLE.pack(header), payload)
     return path
 
 

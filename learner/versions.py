@@ -10,12 +10,12 @@ once per run folder) lets actors refuse weights from another run.
 from __future__ import annotations
 
 import logging
-import os
 import re
 import secrets
 from pathlib import Path
 
 from common.errors import Asrse3Error
+from common.framing import replace_file
 
 VERSION_FILE = "weights_version"
 RUN_ID_FILE = "run_id"
@@ -26,15 +26,6 @@ log = logging.getLogger(__name__)
 
 class VersionFileError(Asrse3Error):
     """The persisted weights version cannot be read; the message says what to do."""
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 class VersionCounter:
@@ -58,7 +49,7 @@ class VersionCounter:
     def next(self) -> int:
         """The next version, written to the run folder first."""
         version = self.value + 1
-        _write_atomic(self.path, f"{version}\n")
+        replace_file(self.path, f"{version}\n".encode())
         self.value = version
         return version
 
@@ -73,5 +64,5 @@ def run_identity(folder: Path, run_name: str) -> str:
                 "%s held %r, not a run id: a new one is made (actors re-confirm it)", path, ident[:40]
             )
         ident = secrets.token_hex(8)
-        _write_atomic(path, ident + "\n")
+        replace_file(path, (ident + "\n").encode())
     return f"{run_name}:{ident}"

@@ -17,6 +17,7 @@ from common.identity import (
     resolve,
 )
 from common.keys import Keys
+from common.rundir import RunDir
 from common.transport import open_session
 from replay.delivery import NEW_INCARNATION, STALE, Delivery
 
@@ -112,7 +113,7 @@ def test_resolve_numbers_rank_and_claim(tmp_path, monkeypatch):
     monkeypatch.setenv("SLURM_STEP_ID", "0")
     ranked = resolve(cfg, "auto", "auto", tmp_path)
     assert ranked.actor_id == 4
-    assert (tmp_path / "actors" / "incarnation-4").read_text().strip() == str(ranked.incarnation)
+    assert RunDir(tmp_path).actor_incarnation(4).read_text().strip() == str(ranked.incarnation)
     monkeypatch.delenv("SLURM_PROCID")
     router = open_session(
         TransportConfig(mode="router", listen=[f"tcp/127.0.0.1:{port}"], shared_memory=False)

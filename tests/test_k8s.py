@@ -18,6 +18,7 @@ from conftest import ROOT
 
 from common.certs import certs_main
 from common.config import Config, load_config
+from common.rundir import RunDir
 
 K8S = ROOT / "deploy" / "k8s"
 SLURM = ROOT / "deploy" / "slurm"
@@ -108,8 +109,7 @@ def _slurm_commands(tmp_path: Path, secure: Path | None) -> dict[str, list[str]]
     fake = home / ".venv" / "bin" / "asrse3"
     fake.write_text('#!/bin/sh\nprintf "%s\\n" "$@" > "$ASRSE3_RUN_DIR/argv"\n')
     fake.chmod(0o755)
-    (run / "learner.ckpt").parent.mkdir(parents=True)
-    (run / "learner.ckpt").write_bytes(b"")  # so that the learner's --resume shows
+    RunDir(run).create().checkpoint.write_bytes(b"")  # so that the learner's --resume shows
     env = dict(
         os.environ, ASRSE3_HOME=str(home), ASRSE3_RUN_DIR=str(run), ASRSE3_ROUTER_ENDPOINT="tcp/node1:7447",
         SLURM_PROCID="1", SLURM_STEP_ID="3", SLURM_JOB_ID="9",
@@ -232,7 +232,7 @@ def _slurm_config(tmp_path: Path, overlay: str, secrets: Path | None) -> Config:
         argv += ["--secure", str(secrets), "--actors", "2"]
     made = subprocess.run(argv, capture_output=True, text=True, timeout=60)
     assert made.returncode == 0, made.stderr
-    return load_config(tmp_path / "run2" / "config.yaml")
+    return load_config(RunDir(tmp_path / "run2").config)
 
 
 def _secrets(tmp_path: Path) -> Path:

@@ -14,6 +14,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from common.config import TransportConfig
 from common.keys import Keys
 from common.metrics import CSV_NAME, MAX_SCALARS, MetricsRecorder, flatten, subscribe
+from common.rundir import RunDir
 from common.transport import DataPublisher, open_session
 from common.wire import encode_stats
 
@@ -138,28 +139,25 @@ def test_short_run_and_its_continuation_leave_metrics_plots_and_recordings(tmp_p
     """A real ``asrse3 train`` (replay, learner, one actor) recording Rerun into its run folder, run twice."""
     import json
     import subprocess
-    import sys
 
-    from conftest import ROOT
+    from conftest import ROOT, train_command
     from test_viz import recording_chunks
 
     from common.plot import FIGURES
 
-    run_dir = tmp_path / "run"
-    cmd = [
-        sys.executable, "-m", "common.cli", "train", "--config", str(ROOT / "deploy/configs/default.yaml"),
-        "--expert", str(expert_file), "--actors", "1", "--episodes", "4", "--run-dir", str(run_dir), "--json",
-        "--rerun-save", "--set", "run.name=ci-metrics", "--set", "model.width=0.125",
-        "--set", "learner.pretrain_steps=4", "--set", "learner.batch_size=8", "--set", "viz.every=2",
-    ]  # fmt: skip
+    run = RunDir(tmp_path / "run")
+    sets = ("run.name=ci-metrics", "learner.pretrain_steps=4", "learner.batch_size=8", "viz.every=2")
+    cmd = train_command(
+        run.root, expert_file, "--actors", "1", "--episodes", "4", "--json", "--rerun-save", sets=sets
+    )
     runs = []
     for _ in range(2):
         done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stderr[-3000:]
-        tb, rows = _scalars(run_dir / "metrics"), _rows(run_dir / "metrics")
-        runs.append((tb, rows, json.loads((run_dir / "summary.json").read_text())))
+        tb, rows = _scalars(run.metrics), _rows(run.metrics)
+        runs.append((tb, rows, json.loads(run.summary.read_text())))
         for name in FIGURES:
-            assert (run_dir / "metrics" / name).stat().st_size > 10_000
+            assert (run.metrics / name).stat().st_size > 10_000
     (tb1, rows1, s1), (tb2, rows2, _) = runs
     for tag in ("learner/loss", "learner/td_error", "learner/steps_per_s", "replay/insert_rate",
                 "replay/sizes/selfplay", "actor/success_rate", "actor/length", "actor/weight_lag"):  # fmt: skip
@@ -167,16 +165,16 @@ def test_short_run_and_its_continuation_leave_metrics_plots_and_recordings(tmp_p
     assert len(tb1["actor/success"]) >= 4 and len(tb2["actor/success"]) >= len(tb1["actor/success"]) + 4
     assert tb2["learner/loss"][-1][0] > tb1["learner/loss"][-1][0]  # the learner step went on
     assert rows2[: len(rows1)] == rows1 and len(rows2) > len(rows1)
-    assert len(list((run_dir / "metrics").glob("events.out.tfevents.*"))) == 2
-    recordings = sorted(p.name for p in (run_dir / "recordings").glob("*.rrd"))
+    assert len(list(run.metrics.glob("events.out.tfevents.*"))) == 2
+    recordings = sorted(p.name for p in run.recordings.glob("*.rrd"))
     assert {"ci-metrics.actor-0.rrd", "ci-metrics.learner-0.rrd", "ci-metrics.supervisor-0.rrd"} <= set(
         recordings
     )
-    actor = recording_chunks(run_dir / "recordings" / "ci-metrics.actor-0.rrd")
+    actor = recording_chunks(run.recordings / "ci-metrics.actor-0.rrd")
     steps = actor["/actor/0/in_hand"][0]
     # every 2nd episode logged with all its steps: 2s episodes alternate picks and places, so more images
     # than logged episodes means places are there too
     assert steps > len([e for e in range(s1["episodes"]) if e % 2 == 0]) and actor["/actor/0/q1"][0] == steps
     assert actor["/actor/0/in_hand"][1] == {"wall_time"} and "/actor/0/levels" in actor
-    supervisor = recording_chunks(run_dir / "recordings" / "ci-metrics.supervisor-0.rrd")
+    supervisor = recording_chunks(run.recordings / "ci-metrics.supervisor-0.rrd")
     assert "wall_time" in supervisor["/actors/success_rate"][1] and "/actors/episode_length" in supervisor

@@ -12,12 +12,13 @@ from PIL import Image
 from common.episodes import EpisodeLog, EpisodeRecord
 from common.metrics import MetricsRecorder
 from common.plot import FIGURES, load_run, plot_runs
+from common.rundir import RunDir
 
 
 def _fake_run(root, episodes: int, p_success: float, seed: int) -> None:
     """A run folder written by the real recorder from the stats messages a short run sends."""
     rng = np.random.default_rng(seed)
-    rec = MetricsRecorder(root / "metrics", window=10)
+    rec = MetricsRecorder(RunDir(root).metrics, window=10)
     t = time.time()
     for i in range(episodes):
         step = 5 * i
@@ -45,18 +46,18 @@ def test_one_run_into_its_folder_and_overlay_of_two(tmp_path):
     out = run_cli("plot", str(a), "--window", "10", timeout=120)
     assert out.returncode == 0, out.stderr
     for name in FIGURES:
-        assert (a / "metrics" / name).is_file() and _nonblank(a / "metrics" / name)
+        assert (RunDir(a).metrics / name).is_file() and _nonblank(RunDir(a).metrics / name)
     paths = plot_runs([a, b], tmp_path / "cmp", window=10)
     assert [p.name for p in paths] == list(FIGURES) and all(_nonblank(p) for p in paths)
     assert not np.array_equal(
-        np.asarray(Image.open(paths[0])), np.asarray(Image.open(a / "metrics" / FIGURES[0]))
+        np.asarray(Image.open(paths[0])), np.asarray(Image.open(RunDir(a).metrics / FIGURES[0]))
     )
 
 
 def test_success_curve_prefers_the_episode_records(tmp_path):
     root = tmp_path / "run"
     _fake_run(root, 10, 0.0, 0)  # the stats say: every episode failed
-    log = EpisodeLog(root / "episodes.csv")
+    log = EpisodeLog(RunDir(root).episodes)
     log.append([EpisodeRecord("0", 0, i, i, 5 * i, 1.0, 2, True, "", time.time()) for i in range(12)])
     log.close()
     run = load_run(root)

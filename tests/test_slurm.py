@@ -18,6 +18,8 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, cli_command, free_port
 
+from common.rundir import RunDir
+
 pytestmark = pytest.mark.slow
 
 SBIN = os.pathsep.join([os.environ.get("PATH", ""), "/usr/sbin", "/sbin"])
@@ -139,7 +141,8 @@ def slurm(tmp_path_factory):
 
 
 def _alive(run_dir: Path, want: set[str]) -> dict | None:
-    """``asrse3 status`` once every role in ``want`` is alive, else None (also while the router starts)."""
+    """``asrse3 status`` once every role in ``want`` is alive and has sent its stats, else None (also while the
+    router starts)."""
     out = subprocess.run(
         cli_command("status", "--run-dir", str(run_dir), "--seconds", "3", "--json"),
         cwd=ROOT, capture_output=True, text=True, timeout=60,
@@ -148,7 +151,7 @@ def _alive(run_dir: Path, want: set[str]) -> dict | None:
         assert "Unable to connect" in out.stderr, out.stderr[-2000:]
         return None
     picture = json.loads(out.stdout)
-    return picture if want <= set(picture["alive"]) else None
+    return picture if want <= set(picture["alive"]) and want <= set(picture["latest"]) else None
 
 
 def _steps(env: dict, job: str) -> dict[str, str]:
@@ -185,7 +188,7 @@ def _left_running(run_dir: Path) -> list[int]:
             args = (proc / "cmdline").read_bytes().decode(errors="replace")
         except OSError:
             continue
-        if proc.name.isdigit() and str(run_dir / "config.yaml") in args:
+        if proc.name.isdigit() and str(RunDir(run_dir).config) in args:
             pids.append(int(proc.name))
     return pids
 
@@ -205,8 +208,8 @@ def test_batch_script_trains_survives_a_cancelled_actor_step_and_stops(slurm, tm
     out_file = tmp_path / f"job-{job}.out"
     try:
         want = {"replay/0", "learner/0", "actor/0", "actor/1"}
-        _wait("config.yaml", (run_dir / "config.yaml").is_file, 60, tmp_path, 0.5)
-        first = _wait("all roles alive", lambda: _alive(run_dir, want), 90, tmp_path)
+        _wait("config.yaml", RunDir(run_dir).config.is_file, 60, tmp_path, 0.5)
+        first = _wait("all roles alive with their stats", lambda: _alive(run_dir, want), 90, tmp_path)
         cancelled = _steps(slurm, job)["actors"]
         subprocess.run(["scancel", cancelled], env=slurm, check=True)
         restarted = _wait(
@@ -231,23 +234,27 @@ def test_batch_script_trains_survives_a_cancelled_actor_step_and_stops(slurm, tm
     assert (
         "starting it again (1/" in output and f"stopped: time budget reached ({BUDGET_MINUTES} min)" in output
     )
-    logs = run_dir / "logs"
+    _check_the_run_after_the_job(RunDir(run_dir), tmp_path, (cancelled, restarted), first)
+
+
+def _check_the_run_after_the_job(run: RunDir, folder: Path, steps: tuple[str, str], first: dict) -> None:
+    """Clean stops of the stateful roles, the actors' incarnations across the cancelled step (``steps``: it
+    and the one that replaced it), newer weights than those of the ``first`` status picture, no role left."""
     # the stateful roles stopped cleanly: actors flushed, the learner checkpointed, the replay closed its log
     # (the router holds no state; it sometimes outlives SIGTERM under load and is then cancelled after 15 s)
     for role in ("replay", "learner", "actor-0", "actor-1"):
-        last = (logs / f"{role}.log").read_text().splitlines()[-1]
-        assert f"{role} exited with 0" in last, f"{role}: {last}\n{_tails(tmp_path)}"
-    summaries = [json.loads(p.read_text()) for p in (run_dir / "actors").glob("actor-*.json")]
+        last = run.log(role).read_text().splitlines()[-1]
+        assert f"{role} exited with 0" in last, f"{role}: {last}\n{_tails(folder)}"
+    summaries = [json.loads(p.read_text()) for p in run.actors.glob("actor-*.json")]
     assert sorted(s["actor"] for s in summaries) == ["0", "1"], "summaries of the restarted step's actors"
     assert all(s["episodes"] > 0 and s["flushed"] for s in summaries), summaries
+    cancelled, restarted = steps
     for ident in ("0", "1"):  # one incarnation killed with the cancelled step, a newer one after the restart
-        starts = [
-            line for line in (logs / f"actor-{ident}.log").read_text().splitlines() if " restart " in line
-        ]
+        starts = [line for line in run.log(f"actor-{ident}").read_text().splitlines() if " restart " in line]
         assert [f"step {cancelled} " in starts[0], f"step {restarted} " in starts[-1]] == [True, True], starts
     # versions acted with (or announced by the learner) while the first actors step ran, against the last
     early = min((e["policy_version"] for e in first["episodes"]), default=None)
     early = first["latest"]["learner/0"]["version"] if early is None else early
     assert max(s["policy_version"] for s in summaries) > early, "actors never received newer weights"
-    assert (run_dir / "learner.ckpt").is_file()
-    assert not _left_running(run_dir), "roles left running after the job"
+    assert run.checkpoint.is_file()
+    assert not _left_running(run.root), "roles left running after the job"

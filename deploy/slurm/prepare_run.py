@@ -16,22 +16,23 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
 import yaml
 
+from common.cli import add_config_args, command
 from common.config import ConfigError, load_config
+from common.framing import replace_file
+from common.rundir import RunDir
 
 
 def _parse(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="prepare_run.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--run-dir", required=True, help="run folder on storage every node shares")
     ap.add_argument("--router", required=True, help="this job's router endpoint, e.g. tcp/node17:7447")
-    ap.add_argument("--config", help="run config YAML (needed on the first submission)")
+    add_config_args(ap)  # --config is needed on the first submission only
     ap.add_argument("--expert", help="expert dataset file (replay.expert_path); made when missing")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     ap.add_argument("--secure", metavar="DIR", help="secure profile with the `asrse3 certs` folder DIR")
     ap.add_argument("--actors", type=int, default=0, help="actor ids 0..N-1 need credentials (--secure)")
     ap.add_argument("--inference", type=int, default=0, help="inference servers; > 0: remote-mode actors")
@@ -59,7 +60,7 @@ def _secure(transport: dict, secrets: Path, router: str, users: list[str]) -> No
     transport["security"].update(enabled=True, dir=str(secrets), user="")
 
 
-def _roles(data: dict, args: argparse.Namespace, run_dir: Path) -> None:
+def _roles(data: dict, args: argparse.Namespace, run_dir: RunDir) -> None:
     """The launcher's own keys: transport (open or secure profile), actor mode, the replay's storage."""
     data["transport"].update(mode="client", connect=[args.router], listen=[])
     if args.inference > 0:
@@ -72,43 +73,38 @@ def _roles(data: dict, args: argparse.Namespace, run_dir: Path) -> None:
         _secure(data["transport"], Path(args.secure).resolve(), args.router, users)
     elif data["transport"]["security"]["enabled"]:
         d = data["transport"]["security"]["dir"]
-        raise ConfigError(f"{run_dir} runs the secure profile: submit with --secure {d or 'DIR'}")
+        raise ConfigError(f"{run_dir.root} runs the secure profile: submit with --secure {d or 'DIR'}")
     replay, env, expert = data["replay"], data["env"], data["expert"]
-    replay["storage_dir"] = replay["storage_dir"] or str(run_dir / "replay")
-    name = f"{env['task']}-{env['action_space']}-{expert['transitions']}.expert"
-    replay["expert_path"] = replay["expert_path"] or str(run_dir / "expert" / name)
+    replay["storage_dir"] = replay["storage_dir"] or str(run_dir.replay)
+    dataset = run_dir.expert_dataset(env["task"], env["action_space"], expert["transitions"])
+    replay["expert_path"] = replay["expert_path"] or str(dataset)
 
 
 def prepare(args: argparse.Namespace) -> tuple[Path, str]:
     """Write the run config; returns its path and the expert dataset path."""
-    run_dir = Path(args.run_dir).resolve()
-    path = run_dir / "config.yaml"
+    run_dir = RunDir(Path(args.run_dir).resolve())
+    path = run_dir.config
     if path.is_file():
         if args.config:
-            print(f"prepare_run: continuing the run in {run_dir} with its config.yaml", file=sys.stderr)
+            print(f"prepare_run: continuing the run in {run_dir.root} with its {path.name}", file=sys.stderr)
         base: Path | str = path
     elif args.config:
         base = args.config
     else:
-        raise ConfigError(f"{run_dir} has no config.yaml yet: the first submission needs --config FILE")
+        raise ConfigError(f"{run_dir.root} has no {path.name} yet: the first submission needs --config FILE")
     overrides = list(args.set)
     if args.expert:
         overrides.append(f"replay.expert_path={Path(args.expert).resolve()}")
     data = load_config(base, overrides).to_dict()
     _roles(data, args, run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"config.yaml.{os.getpid()}.tmp")
-    tmp.write_text(yaml.safe_dump(json.loads(json.dumps(data)), sort_keys=False))
-    os.replace(tmp, path)
+    run_dir.create()
+    replace_file(path, yaml.safe_dump(json.loads(json.dumps(data)), sort_keys=False).encode())
     return path, data["replay"]["expert_path"]
 
 
+@command("prepare_run")
 def main(argv: list[str] | None = None) -> int:
-    try:
-        _, expert = prepare(_parse(argv))
-    except ConfigError as exc:
-        print(f"prepare_run: {exc}", file=sys.stderr)
-        return 2
+    _, expert = prepare(_parse(argv))
     print(expert)
     return 0
 
