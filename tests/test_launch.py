@@ -9,16 +9,7 @@ import pytest
 from conftest import ROOT, run_cli
 
 from common.dataset import scan_dataset
-
-
-@pytest.fixture(scope="module")
-def expert_2s(tmp_path_factory):
-    out = tmp_path_factory.mktemp("expert") / "2s.expert"
-    done = run_cli(
-        "expert", "--task", "2s", "--transitions", "16", "--workers", "1", "--seed", "0", "--out", str(out)
-    )
-    assert done.returncode == 0, done.stderr[-2000:]
-    return out
+from common.rundir import RunDir
 
 
 @pytest.mark.parametrize(
@@ -28,9 +19,10 @@ def expert_2s(tmp_path_factory):
         ("env.action_space=6dof", "action_space is 'xyt'"),
     ],
 )
-def test_replay_refuses_a_mismatched_dataset_with_one_line(tmp_path, expert_2s, override, needs):
+def test_replay_refuses_a_mismatched_dataset_with_one_line(tmp_path, expert_file, override, needs):
+    """``expert_file`` is a 2s x-y-θ dataset (conftest)."""
     done = run_cli(
-        "replay", "--expert", str(expert_2s), "--set", override, "--set", f"replay.storage_dir={tmp_path / 'r'}",
+        "replay", "--expert", str(expert_file), "--set", override, "--set", f"replay.storage_dir={tmp_path / 'r'}",
         timeout=120,
     )  # fmt: skip
     assert done.returncode != 0
@@ -57,7 +49,7 @@ def test_launch_local_makes_and_trains_on_the_overridden_tasks_dataset(tmp_path)
         assert done.returncode == 0, done.stderr[-3000:]
         assert "task 4s, action space xyt: expert dataset data/4s-xyt-12.expert" in done.stderr
         assert scan_dataset(dataset).header["task"] == "4s"
-        config = (run_dir / "config.yaml").read_text()
+        config = RunDir(run_dir).config.read_text()
         assert "task: 4s" in config and str(dataset) in config
         assert json.loads(done.stdout.strip().splitlines()[-1])["stop_reason"].startswith("time budget")
     finally:

@@ -11,11 +11,10 @@
 import json
 import re
 import subprocess
-import sys
 
 import numpy as np
 import pytest
-from conftest import ROOT, run_cli
+from conftest import ROOT, train_command
 
 from common.config import load_config
 from common.episodes import moving_average, read_episodes
@@ -57,28 +56,18 @@ def test_progress_and_status_show_the_phase_and_the_limiter():
 FIRST_SELFPLAY = re.compile(r"first self-play weights: version (\d+) at step (\d+)")
 
 
-@pytest.fixture(scope="module")
-def expert_file(tmp_path_factory):
-    out = tmp_path_factory.mktemp("expert") / "2s.expert"
-    done = run_cli(
-        "expert", "--task", "2s", "--transitions", "64", "--workers", "1", "--seed", "0", "--out", str(out)
-    )
-    assert done.returncode == 0, done.stderr[-2000:]
-    return out
-
-
 def train(run_dir, expert, pretrain_steps: int, episodes: int, name: str) -> dict:
-    cmd = [
-        sys.executable, "-m", "common.cli", "train", "--config", str(ROOT / "deploy/configs/default.yaml"),
-        "--expert", str(expert), "--actors", "1", "--episodes", str(episodes), "--run-dir", str(run_dir),
-        "--json", "--set", f"run.name={name}", "--set", "model.width=0.125",
-        "--set", f"learner.pretrain_steps={pretrain_steps}", "--set", "learner.weights_every=5",
-        "--set", "learner.batch_size=8", "--set", "replay.min_size=8", "--set", "run.success_window=5",
-        "--set", "learner.checkpoint_seconds=5",
-    ]  # fmt: skip
+    sets = (f"run.name={name}", f"learner.pretrain_steps={pretrain_steps}", "learner.weights_every=5")
+    sets += (
+        "learner.batch_size=8",
+        "replay.min_size=8",
+        "run.success_window=5",
+        "learner.checkpoint_seconds=5",
+    )
+    cmd = train_command(run_dir, expert, "--actors", "1", "--episodes", str(episodes), "--json", sets=sets)
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=400)
     assert done.returncode == 0, done.stderr[-3000:]
-    return json.loads((run_dir / "summary.json").read_text())
+    return json.loads(RunDir(run_dir).summary.read_text())
 
 
 def first_selfplay(run_dir) -> tuple[int, int]:
