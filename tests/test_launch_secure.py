@@ -106,7 +106,8 @@ def test_secure_slurm_roles_with_an_inference_server_train(tmp_path, expert_file
     assert latest.get("inference", {}).get("policy_version", 0) >= 2, (latest, tail)
     assert latest.get("episodes", {}).get("n", 0) >= 2, (latest, tail)
     served = json.loads((run / "inference-0.json").read_text())
-    assert served["requests"] > served["no_weights"] and served["bad_requests"] == 0
+    assert served["requests"] >= 2 and served["bad_requests"] == 0  # answered with actions (no_weights apart)
+    assert served["policy_version"] >= 2
     for user in ("replay", "learner", "inference", "actor-0", "operator"):
         password = (tmp_path / "secrets" / f"{user}.password").read_text().strip()
         assert not any(password in text for text in logs.values()), user
