@@ -4,15 +4,17 @@ continuous ↔ grid scaling, the config refusals, and a learning smoke test on r
 from __future__ import annotations
 
 import copy
+import json
 
 import numpy as np
 import pytest
 import torch
-from conftest import tiny_config
+from conftest import ROOT, run_cli, tiny_config
 
 from actor.env.env import make
 from actor.policy import ActorPolicy
 from common.config import ConfigError, load_config
+from common.episodes import read_episodes
 from common.masks import object_pixels
 from common.transition import Transition, TransitionBatch
 from learner.agent import make_agent, random_actions
@@ -139,3 +141,34 @@ def test_learning_smoke_on_real_2s_transitions():
         q_initial = agent.nets.critic(hm, ih, g, initial(hm, ih, g)).mean()
         q_trained = agent.nets.critic(hm, ih, g, agent.nets.actor(hm, ih, g)).mean()
     assert q_trained > q_initial
+
+
+@pytest.mark.slow
+def test_ddpg_trains_through_the_service_and_its_checkpoint_evaluates(tmp_path):
+    """`asrse3 train` with the DDPG preset (replay, learner, an actor as processes; no demonstrations): the
+    learner trains, newer actor weights reach the actor, episodes are recorded, and `asrse3 eval` runs the
+    checkpoint."""
+    run_dir = tmp_path / "run"
+    sets = ["model.size=compact", "model.width=0.125", "learner.device=cpu", "learner.batch_size=8"]
+    sets += ["learner.weights_every=2", "replay.min_size=8", "actor.epsilon_episodes=20", "run.name=ci-ddpg"]
+    args = [
+        "--config",
+        str(ROOT / "deploy/configs/dqn-ddpg.yaml"),
+        "--run-dir",
+        str(run_dir),
+        "--actors",
+        "1",
+    ]
+    args += ["--episodes", "6", "--minutes", "2", "--json", *[a for s in sets for a in ("--set", s)]]
+    done = run_cli("train", *args, timeout=400)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads(done.stdout.strip().splitlines()[-1])
+    assert summary["episodes"] > 0 and summary["exit_codes"]["learner"] == [0]
+    rows = read_episodes(run_dir / "episodes.csv")
+    assert len(rows["episode"]) > 0 and rows["learner_step"].max() > 0
+    assert rows["policy_version"].max() > rows["policy_version"].min(), "the actor never got newer weights"
+    ev = run_cli(
+        "eval", "--checkpoint", str(run_dir / "learner.ckpt"), "--episodes", "2", "--json", timeout=200
+    )
+    assert ev.returncode == 0, ev.stderr[-2000:]
+    assert json.loads(ev.stdout.strip().splitlines()[-1])["episodes"] == 2
