@@ -21,9 +21,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import queue
 import random
 import socket
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -40,6 +42,7 @@ log = logging.getLogger(__name__)
 
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 ROUTER_DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
+ROUTER_CLOSE_SECONDS = 5.0  # SIGTERM to exit stays under this plus the 0.5 s stop poll
 
 
 def zenoh_config(transport_cfg: Any) -> zenoh.Config:
@@ -250,6 +253,26 @@ def declare_alive(session: zenoh.Session, keys: Keys, role: str, ident: str | in
     return session.liveliness().declare_token(keys.alive(role, ident))
 
 
+def close_within(session: zenoh.Session, seconds: float) -> bool:
+    """Close ``session`` on a helper thread, waiting at most ``seconds``; False when it did not close in time.
+
+    zenoh 1.10's close can deadlock: a router closing while clients still push BLOCK traffic through it was
+    seen waiting forever on a transport lock (``TransportUnicastUniversal::delete``) that its rx tasks hold,
+    and more often giving up after 10 s with ``ZError: close operation timed out``.
+    """
+    closed = threading.Event()
+
+    def close() -> None:
+        try:
+            session.close()
+            closed.set()
+        except zenoh.ZError as exc:
+            log.warning("zenoh session close failed: %s", exc)
+
+    threading.Thread(target=close, name="zenoh-close", daemon=True).start()
+    return closed.wait(seconds)
+
+
 def _open_router_file(path: str) -> zenoh.Session:
     try:
         return zenoh.open(zenoh.Config.from_file(path))
@@ -289,5 +312,17 @@ def router_main(argv: list[str] | None = None) -> int:
     log.info("zenoh router %s listening on %s", session.zid(), where)
     while not stop.wait(0.5):
         pass
-    session.close()
-    return stop.outcome.exit_code
+    code = stop.outcome.exit_code
+    if not close_within(session, ROUTER_CLOSE_SECONDS):
+        # A router holds no state, so leaving without the close loses nothing; the normal interpreter exit
+        # would drop the session again and block on the same lock.
+        log.warning(
+            "zenoh router: the session did not close within %.0f s (zenoh's close stalls while clients still "
+            "send through the router); exiting without it (%s)",
+            ROUTER_CLOSE_SECONDS,
+            stop.reason,
+        )
+        logging.shutdown()
+        os._exit(code)
+    log.info("zenoh router stopped (%s)", stop.reason)
+    return code
