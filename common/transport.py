@@ -135,12 +135,13 @@ class DataPublisher:
 
     @property
     def matched(self) -> bool:
-        return bool(self._pub.matching_status)
+        """A subscriber matches the key (``MatchingStatus`` itself is always truthy: read ``.matching``)."""
+        return self._pub.matching_status.matching
 
     def wait_matched(self, timeout: float) -> bool:
         """Wait until a subscriber matches the key (True) or ``timeout`` seconds pass (False)."""
         deadline = time.monotonic() + timeout
-        while not self._pub.matching_status:
+        while not self.matched:
             if time.monotonic() >= deadline:
                 return False
             time.sleep(0.005)
