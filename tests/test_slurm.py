@@ -240,9 +240,9 @@ def test_batch_script_trains_survives_a_cancelled_actor_step_and_stops(slurm, tm
 def _check_the_run_after_the_job(run: RunDir, folder: Path, steps: tuple[str, str], first: dict) -> None:
     """Clean stops of the stateful roles, the actors' incarnations across the cancelled step (``steps``: it
     and the one that replaced it), newer weights than those of the ``first`` status picture, no role left."""
-    # the stateful roles stopped cleanly: actors flushed, the learner checkpointed, the replay closed its log
-    # (the router holds no state; it sometimes outlives SIGTERM under load and is then cancelled after 15 s)
-    for role in ("replay", "learner", "actor-0", "actor-1"):
+    # every role stopped cleanly: actors flushed, the learner checkpointed, the replay closed its log, the
+    # router left within its bounded close (common.transport.ROUTER_CLOSE_SECONDS)
+    for role in ("router", "replay", "learner", "actor-0", "actor-1"):
         last = run.log(role).read_text().splitlines()[-1]
         assert f"{role} exited with 0" in last, f"{role}: {last}\n{_tails(folder)}"
     summaries = [json.loads(p.read_text()) for p in run.actors.glob("actor-*.json")]

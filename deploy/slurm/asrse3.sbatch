@@ -176,7 +176,7 @@ stop_joined
 stop_step inference 15 # it holds no state
 stop_step learner
 stop_step replay
-stop_step router 15 # it holds no state
+stop_step router 15 # it holds no state and exits within 6 s (bounded close); 15 s is only a fallback
 wait
 echo "$reason" >"$stopfile"
 echo "asrse3.sbatch: stopped: $reason; logs in $ASRSE3_RUN_DIR/logs"
