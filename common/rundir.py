@@ -79,11 +79,6 @@ class RunDir:
         return self.actors / f"incarnation-{int(actor_id)}"
 
     @property
-    def incarnations(self) -> Path:
-        """The supervisor's last incarnation per actor, so a continued run starts past them."""
-        return self.root / "incarnations.json"
-
-    @property
     def logs(self) -> Path:
         return self.root / "logs"
 

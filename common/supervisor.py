@@ -38,7 +38,7 @@ from common.cli import EXIT_USAGE, ROLE_CHECKS, add_config_args, command, resolv
 from common.config import Config, load_config
 from common.episodes import read_episodes, success_curve
 from common.errors import UsageError
-from common.framing import replace_file
+from common.identity import next_incarnation
 from common.keys import Keys
 from common.metrics import finish, open_recorder
 from common.progress import Progress
@@ -73,6 +73,7 @@ class Role:
     argv: list[str]
     log_path: Path
     nice: int = 0
+    actor_id: int | None = None  # actors only: each start takes the next incarnation of this id
     proc: subprocess.Popen | None = None
     incarnation: int = 0
     restarts: int = 0
@@ -289,19 +290,17 @@ class Supervisor:
                 _role_argv("actor", run_dir) + ["--id", str(i)],
                 run_dir.log(f"actor-{i}"),
                 nice=ACTOR_NICE,
+                actor_id=i,
             )
             for i in range(cfg.actor.count)
         ]
         self.stats = RunStats()
         self.stop = Stop()
         # A rerun into the same folder continues the run: the replay restores its log, the learner resumes
-        # from its checkpoint, and every actor starts past its last incarnation (the replay ignores
-        # transitions of an (actor, incarnation, seq) it already holds, so reusing one would lose data).
-        path = run_dir.incarnations
-        self.incarnations: dict[str, int] = json.loads(path.read_text()) if path.is_file() else {}
-        for role in self.actors:
-            if role.name in self.incarnations:
-                role.incarnation = int(self.incarnations[role.name]) + 1
+        # from its checkpoint, and every actor start takes a new incarnation by the rule actors started
+        # without a supervisor follow (common.identity.next_incarnation: Unix time in ms, past the last one
+        # of its id in the run folder), so the replay, which keeps the newest incarnation per actor, takes
+        # the actors of a folder continued from a cluster run as new ones.
         if run_dir.checkpoint.is_file():
             print(
                 f"asrse3 train: continuing the run in {run_dir.root} (use another --run-dir for a new one)",
@@ -320,10 +319,9 @@ class Supervisor:
         return []
 
     def _start(self, role: Role) -> None:
+        if role.actor_id is not None:
+            role.incarnation = next_incarnation(role.actor_id, self.run_dir.root)
         role.start(self._extra(role))
-        if role in self.actors:
-            self.incarnations[role.name] = role.incarnation
-            replace_file(self.run_dir.incarnations, json.dumps(self.incarnations).encode())
 
     def _give_up(self, role: Role, code: int, why: str) -> None:
         """Stop the run because ``role`` cannot go on; its log's last lines say why."""
@@ -346,13 +344,12 @@ class Supervisor:
             self._give_up(role, code, f"died {role.restarts + 1} times")
             return False
         role.restarts += 1
-        role.incarnation += 1
         cause = (role.log_tail(1) or ["(empty log)"])[0]
+        self._start(role)
         print(
-            f"asrse3 train: {role.name} exited with {code}: {cause}; restarting (incarnation {role.incarnation})",
+            f"asrse3 train: {role.name} exited with {code}: {cause}; restarted (incarnation {role.incarnation})",
             file=sys.stderr,
         )
-        self._start(role)
         return True
 
     def _check_budget(self, learner_running: bool, actors_running: list[bool], elapsed: float) -> None:

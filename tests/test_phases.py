@@ -108,7 +108,10 @@ def test_selfplay_starts_after_pretraining_and_records_continue(tmp_path, expert
     rows = read_episodes(RunDir(run_dir).episodes)
     keys = list(zip(rows["actor"], rows["incarnation"], rows["episode"], strict=True))
     assert len(keys) == len(set(keys)), "an episode was recorded twice"
-    assert set(rows["incarnation"][n1:].tolist()) == {1}, "the continued run's actor is incarnation 1"
+    continued = set(rows["incarnation"][n1:].tolist())
+    assert len(continued) == 1 and min(continued) > max(rows["incarnation"][:n1]), (
+        "a new incarnation continues"
+    )
     curve = second["curve"]
     assert curve[-1]["episodes"] == len(keys) and second["success_window"] == 5
     assert curve[-1]["success_rate"] == pytest.approx(moving_average(rows["success"], 5)[-1], abs=1e-4)

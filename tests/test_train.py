@@ -7,6 +7,7 @@ budget stops everything cleanly with a summary and a checkpoint in the run folde
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -16,6 +17,8 @@ from pathlib import Path
 from conftest import ROOT, train_command
 
 from common.rundir import RunDir
+
+START = re.compile(r"=== start actor-\d+ incarnation (\d+) ")  # the supervisor's line at each start
 
 
 def _role_args(run_dir: Path) -> dict[int, list[str]]:
@@ -90,7 +93,8 @@ def test_train_runs_restarts_an_actor_and_stops_on_budget(tmp_path, expert_file)
     assert full["learner"].get("step", 0) > 0, "the learner never reported a training step"
     versions = [c["policy_version"] for c in full["curve"]]
     assert max(versions) > min(versions), "actors never acted with newer weights"
-    assert "incarnation 1" in RunDir(run_dir).log("actor-1").read_text()
+    starts = START.findall(RunDir(run_dir).log("actor-1").read_text())
+    assert len(starts) >= 2 and starts == sorted(set(starts), key=int), f"actor-1's incarnations: {starts}"
     assert RunDir(run_dir).checkpoint.is_file(), "no checkpoint in the run folder"
     assert not _actor_pids(run_dir, 0) and not _actor_pids(run_dir, 1), "actors left running"
 
@@ -129,6 +133,7 @@ def test_rerun_in_the_same_folder_continues_the_run(tmp_path, expert_file):
     cmd = train_command(
         run_dir, expert_file, "--actors", "1", "--episodes", "3", "--minutes", "3", "--json", sets=sets
     )
+    started_ms = int(time.time() * 1000)
     first = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert first.returncode == 0, first.stderr[-3000:]
     before = json.loads(RunDir(run_dir).summary.read_text())
@@ -139,5 +144,9 @@ def test_rerun_in_the_same_folder_continues_the_run(tmp_path, expert_file):
     # the replay restored the first run's table and stored the second run's transitions next to them
     assert after["replay"]["sizes"]["selfplay"] > before["replay"]["sizes"]["selfplay"] > 0
     assert after["replay"]["duplicates"] == 0
-    assert json.loads(RunDir(run_dir).incarnations.read_text()) == {"actor-0": 1}
+    # each run's actor was a new incarnation by the rule of actors started without the supervisor (Unix
+    # time in ms, past the last one of its id in the run folder: common.identity), the last one recorded
+    incarnations = sorted(int(p.name.split(".")[1]) for p in RunDir(run_dir).actors.glob("actor-0.*.json"))
+    assert len(incarnations) == 2 and incarnations[0] >= started_ms, incarnations
+    assert RunDir(run_dir).actor_incarnation(0).read_text().strip() == str(incarnations[1])
     assert after["learner"]["step"] > before["learner"]["step"]
