@@ -1,7 +1,7 @@
 """The inference role, ``asrse3 inference`` (docs/inference.md): the greedy chain for remote-mode actors, batched.
 
-    server = InferenceServer(cfg, "0")
-    server.run(stop)            # until ``stop`` is set, SIGTERM/SIGINT (the CLI) or a ``control`` stop
+    server = InferenceServer(cfg, "0")     # its session, queryable, weights feed and liveliness token
+    server.run()                          # until stopped: SIGTERM/SIGINT (the CLI), a ``control`` stop
 
 SEED RL's split: actors send observations, this process holds the networks and answers with actions.
 
@@ -25,13 +25,12 @@ SEED RL's split: actors send observations, this process holds the networks and a
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -46,13 +45,17 @@ from common.act_wire import (
     encode_error,
     request_id_of,
 )
+from common.cli import command, load_args_config, role_parser
 from common.config import Config
+from common.errors import UsageError
+from common.framing import replace_file
 from common.keys import Keys, check_chunk
-from common.runtime import Stop
-from common.transport import DataPublisher, QueueSubscriber, declare_alive
-from common.wire import Weights, WireError, WireSpec, decode_control, encode_stats
+from common.loglimit import RefusalLog
+from common.rundir import RunDir
+from common.runtime import Periodic, RoleRuntime, Service, Stop, run_role
+from common.wire import Weights, WireError, WireSpec
 
-log = logging.getLogger("asrse3.inference")
+log = logging.getLogger(__name__)
 
 STATS_SECONDS = 2.0
 POLL_SECONDS = 0.1
@@ -232,18 +235,34 @@ class WeightsFeed:
         self.client.close()
 
 
-class InferenceServer:
-    """One inference server: ``run`` serves ``act/<id>`` until ``stop`` is set."""
+class InferenceServer(Service):
+    """One inference server, a role on the shared runtime (``common.runtime``): ``run`` serves ``act/<id>``
+    until stopped (SIGTERM/SIGINT, a ``control`` stop, or ``stop`` set) and returns its summary."""
 
-    def __init__(self, cfg: Config, server_id: str, device: str | None = None) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        server_id: str,
+        device: str | None = None,
+        *,
+        stop: Stop | None = None,
+        session: Any = None,
+        run_dir: RunDir | None = None,
+    ) -> None:
         self.cfg, self.id = cfg, check_chunk(str(server_id), "inference server id")
-        self.keys = Keys(cfg.run.name)
         self.spec = WireSpec.from_config(cfg)
         self.policy = BatchedPolicy(cfg, device)
         self.queue = BatchQueue(cfg.inference.max_batch, cfg.inference.max_wait_ms / 1e3)
         self.counters = ServerCounters()
-        self.ready = threading.Event()  # set once the queryable and the token are declared
-        self.feed: WeightsFeed | None = None  # while ``run`` serves
+        self.refusals = RefusalLog(log, f"inference {self.id}: refused requests")
+        self.run_dir = run_dir
+        self.runtime = rt = RoleRuntime(cfg, "inference", self.id, stop=stop, session=session)
+        self.keys = rt.keys
+        with rt.guard():
+            act = rt.session.declare_queryable(self.keys.act(self.id), self.queue.put)
+            rt.push(act, "undeclare")
+            self.feed = rt.enter(WeightsFeed(rt.session, self.keys, self.policy.arch, f"inference/{self.id}"))
+            rt.announce()
 
     def serve(self, batch: list[Pending], wait_ms: float = 0.0) -> None:
         """Answer one closed batch: refusals first, then one forward pass for the well-formed requests."""
@@ -254,7 +273,9 @@ class InferenceServer:
                 good.append((item, decode_act_request(data, self.spec)))
             except WireError as exc:
                 self.counters.bad_requests += 1
-                log.warning("inference %s: refused a malformed request: %s", self.id, exc)
+                self.refusals.warn(
+                    "bad_request", "inference %s: refused a malformed request: %s", self.id, exc
+                )
                 self._reply(item.query, encode_error(request_id_of(data), "bad_request", str(exc)))
         if not good:
             return
@@ -291,105 +312,68 @@ class InferenceServer:
             self.counters.bad_weights += 1
             log.error("inference %s: refused weights: %s", self.id, exc)
 
-    def run(self, stop: threading.Event, session: Any) -> dict[str, Any]:
-        """Serve until ``stop``; the caller owns ``session``. Returns the counters' summary."""
-        act = session.declare_queryable(self.keys.act(self.id), self.queue.put)
-        token = declare_alive(session, self.keys, "inference", self.id)
-        control = QueueSubscriber(session, self.keys.control)
-        stats = DataPublisher(session, self.keys.stats("inference", self.id), block=False)
-        feed = self.feed = WeightsFeed(session, self.keys, self.policy.arch, f"inference/{self.id}")
-        self.ready.set()
-        next_stats = time.monotonic() + STATS_SECONDS
-        try:
-            while not stop.is_set():
-                self._apply_weights(feed)
+    def run(self) -> dict[str, Any]:
+        """Serve until stopped, close everything; the summary (the counters' and ``outcome``), also left in
+        the run folder as ``inference-<id>.json`` when there is one."""
+        log.info(
+            "inference %s serving %s on %s (max_batch %d, max_wait %.1f ms)",
+            self.id,
+            self.keys.act(self.id),
+            self.policy.chain.device,
+            self.cfg.inference.max_batch,
+            self.cfg.inference.max_wait_ms,
+        )
+        stats = Periodic(STATS_SECONDS)
+        with self:
+            while not self.stop.is_set():
+                self._apply_weights(self.feed)
                 batch, wait_ms = self.queue.next_batch()
                 if batch:
                     self.serve(batch, wait_ms)
-                self._handle_control(control, stop)
-                if time.monotonic() >= next_stats:
-                    next_stats = time.monotonic() + STATS_SECONDS
-                    stats.put(encode_stats("inference", self.id, self.stats()))
-        finally:
-            feed.close()
-            stats.close()
-            control.close()
-            token.undeclare()
-            act.undeclare()
-        return self.stats()
+                if stats.due():
+                    self.runtime.publish_stats(self.stats())
+                    self.refusals.flush()
+            self.refusals.flush(force=True)
+        summary = {"outcome": self.runtime.outcome(finished=False), **self.stats()}
+        if self.run_dir is not None:
+            replace_file(
+                self.run_dir.create().inference_summary(self.id), json.dumps(summary, indent=1).encode()
+            )
+        return summary
 
     def stats(self) -> dict[str, Any]:
         return self.counters.summary() | {
-            "weights_refused": self.feed.refused if self.feed is not None else 0,  # decoder or gate said no
+            "weights_refused": self.feed.refused,  # the decoder or the gate said no
             "policy_version": self.policy.version,
             "device": str(self.policy.chain.device),
         }
 
-    def _handle_control(self, control: QueueSubscriber, stop: threading.Event) -> None:
-        for _, data in control.drain(16):
-            try:
-                msg = decode_control(data)
-            except WireError as exc:
-                log.warning("inference %s: dropped a bad control message: %s", self.id, exc)
-                continue
-            if msg.command == "stop" and msg.target in ("*", "inference", f"inference/{self.id}"):
-                stop.set()
+
+def _server(cfg: Config, args: Any, stop: Stop) -> InferenceServer:
+    """The server the CLI runs; a bad id or device is one line (``UsageError``), as a bad config key is."""
+    run_dir = RunDir(args.run_dir) if args.run_dir else None
+    try:
+        return InferenceServer(cfg, args.id, args.device, stop=stop, run_dir=run_dir)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from exc
 
 
+@command("asrse3 inference")
 def inference_main(argv: list[str] | None = None) -> int:
     """``asrse3 inference --config C [--set K=V] [--id I] [--device D] [--threads N] [--run-dir D]``."""
-    import argparse
-    import json
-    import sys
-
-    from common.config import load_config
-    from common.transport import open_session
-
-    ap = argparse.ArgumentParser(
-        prog="asrse3 inference",
-        description="batched greedy-chain server for remote actors (docs/inference.md)",
+    ap = role_parser(
+        "asrse3 inference",
+        "batched greedy-chain server for remote actors (docs/inference.md)",
+        run_dir_help="run folder; the server leaves inference-<id>.json there at exit",
     )
-    ap.add_argument("--config", help="YAML run config (the learner's: same model and env)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     ap.add_argument("--id", default="0", help="server id, one key chunk (several servers: distinct ids)")
     ap.add_argument("--device", choices=("auto", "cpu", "cuda"), help="default: inference.device")
     ap.add_argument(
         "--threads", type=int, help="torch intra-op threads (default: inference.threads; 0: torch's)"
     )
-    ap.add_argument("--run-dir", help="run folder; the server leaves inference-<id>.json there at exit")
-    ap.add_argument("--json", action="store_true", help="end with one JSON summary line on stdout")
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    try:
-        cfg = load_config(args.config, args.set)
-        threads = cfg.inference.threads if args.threads is None else args.threads
-        if threads > 0:
-            torch.set_num_threads(threads)
-        server = InferenceServer(cfg, args.id, args.device)
-    except ValueError as exc:
-        print(f"asrse3 inference: {exc}", file=sys.stderr)
-        return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    session = open_session(cfg.transport)
-    log.info(
-        "inference %s serving %s on %s (max_batch %d, max_wait %.1f ms)",
-        server.id,
-        server.keys.act(server.id),
-        server.policy.chain.device,
-        cfg.inference.max_batch,
-        cfg.inference.max_wait_ms,
-    )
-    try:
-        summary = server.run(stop, session)
-    finally:
-        session.close()
-    log.info("inference %s done: %s", server.id, json.dumps(summary))
-    if args.run_dir:
-        out = Path(args.run_dir) / f"inference-{server.id}.json"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(summary, indent=1))
-    if args.json:
-        print(json.dumps(summary), flush=True)
-    return 0
+    cfg = load_args_config(args)
+    threads = cfg.inference.threads if args.threads is None else args.threads
+    if threads > 0:
+        torch.set_num_threads(threads)
+    return run_role(lambda stop: _server(cfg, args, stop), args.json)

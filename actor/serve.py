@@ -24,8 +24,6 @@ import argparse
 import dataclasses
 import json
 import logging
-import signal
-import sys
 import threading
 import time
 import zlib
@@ -44,15 +42,19 @@ from common.act_wire import (
     request_id_of,
 )
 from common.actions import grid_from_config
+from common.cli import add_config_args, command, load_args_config, setup_logging
 from common.client import DEFAULT_NAME, DEFAULT_PORT, PolicyClient, in_hand_image
-from common.config import Config, config_from_dict, load_config
+from common.config import Config, config_from_dict
+from common.errors import UsageError
 from common.geometry import heuristic_z
 from common.keys import Keys, check_chunk
-from common.transport import QueueQueryable, declare_alive, open_session
+from common.loglimit import RefusalLog
+from common.runtime import Stop, install_stop_signals
+from common.transport import QueueQueryable, declare_alive, free_port, open_session
 from common.wire import WireError, WireSpec
 from learner.checkpoint import read_checkpoint
 
-log = logging.getLogger("asrse3.serve")
+log = logging.getLogger(__name__)
 
 POLL_SECONDS = 0.1
 
@@ -86,6 +88,7 @@ class PolicyServer:
             "resolution": self.grid.resolution,
         }
         self.counters = {"requests": 0, "refused": 0}
+        self.refusals = RefusalLog(log, "serve: refused requests")
 
     def reply_for(self, request: int, obs: Any) -> ServeReply:
         """The greedy action of one observation as grid indices, pose, primitive and Q-values."""
@@ -117,7 +120,7 @@ class PolicyServer:
             req = decode_serve_request(data, self.spec)
         except WireError as exc:
             self.counters["refused"] += 1
-            log.warning("serve: refused a malformed request: %s", exc)
+            self.refusals.warn("bad_request", "serve: refused a malformed request: %s", exc)
             return encode_error(request_id_of(data), "bad_request", str(exc))
         return encode_serve_reply(self.reply_for(req.request, req.obs))
 
@@ -138,14 +141,7 @@ class PolicyServer:
         finally:
             token.undeclare()
             queryable.close()
-
-
-def _free_loopback_endpoint() -> str:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+            self.refusals.flush(force=True)
 
 
 def demo_episode(client: PolicyClient, cfg: Config, env_seed: int) -> dict[str, Any]:
@@ -177,7 +173,7 @@ def run_demo(server: PolicyServer, name: str, episodes: int, seed: int) -> dict[
     from actor.evaluate import eval_seed, wilson_interval
     from common.config import TransportConfig
 
-    endpoint = _free_loopback_endpoint()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     session = open_session(TransportConfig(listen=[endpoint], shared_memory=False))
     stop, ready = threading.Event(), threading.Event()
     thread = threading.Thread(target=server.run, args=(stop, session, name, ready), daemon=True)
@@ -231,28 +227,32 @@ def _parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--episodes", type=int, default=10, help="--demo episodes (default 10)")
     ap.add_argument("--seed", type=int, default=0, help="--demo: episode k uses asrse3 eval's seed (seed, k)")
-    ap.add_argument("--config", help="YAML config replacing the checkpoint's (same model and env)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    add_config_args(ap)  # a config replacing the checkpoint's (same model and env)
     ap.add_argument("--json", action="store_true", help="--demo: print the summary as one JSON line")
     return ap
 
 
-def serve_main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+def _server(args: argparse.Namespace) -> PolicyServer:
+    """The server of the checkpoint; a bad argument, config or checkpoint is one line (``UsageError``)."""
     try:
         check_chunk(args.name, "--name")
         if args.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-        cfg = load_config(args.config, args.set) if args.config or args.set else None
+        cfg = load_args_config(args) if args.config or args.set else None
         if args.threads > 0:
             import torch
 
             torch.set_num_threads(args.threads)
-        server = PolicyServer(args.checkpoint, cfg, args.device)
+        return PolicyServer(args.checkpoint, cfg, args.device)
     except ValueError as exc:
-        print(f"asrse3 serve: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(str(exc)) from exc
+
+
+@command("asrse3 serve")
+def serve_main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    setup_logging()
+    server = _server(args)
     if args.demo:
         summary = run_demo(server, args.name, args.episodes, args.seed)
         lo, hi = summary["ci95"]
@@ -276,9 +276,7 @@ def _serve_forever(server: PolicyServer, args: argparse.Namespace) -> int:
     session = open_session(
         TransportConfig(mode=mode, listen=listen, connect=args.connect, shared_memory=False)
     )
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = install_stop_signals(Stop())
     key = Keys(server.cfg.run.name).serve_act(args.name)
     ident = server.identity
     log.info(

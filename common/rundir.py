@@ -78,6 +78,10 @@ class RunDir:
         """The last incarnation ``--incarnation auto`` gave ``actor_id`` (``common.identity``)."""
         return self.actors / f"incarnation-{int(actor_id)}"
 
+    def inference_summary(self, server_id: str) -> Path:
+        """The summary an inference server leaves when it stops."""
+        return self.root / f"inference-{check_chunk(str(server_id), 'inference server id')}.json"
+
     @property
     def logs(self) -> Path:
         return self.root / "logs"

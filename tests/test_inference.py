@@ -34,6 +34,7 @@ from common.act_wire import (
 )
 from common.config import Config, TransportConfig
 from common.masks import action_mask
+from common.runtime import RunOutcome
 from common.transition import Observation, in_hand_channels
 from common.transport import open_session, query_once
 from common.wire import VERSION, WireSpec, encode_weights, pack_array
@@ -179,18 +180,19 @@ def _cfg(port: int, *extra: str) -> Config:
 
 
 class ServerThread:
+    """An inference server (its own session, queryable and token, declared when constructed) serving in a
+    thread; ``close`` stops it and waits for its teardown."""
+
     def __init__(self, cfg: Config, server_id: str = "0") -> None:
         self.server = InferenceServer(cfg, server_id)
-        self.session = open_session(cfg.transport)
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self.server.run, args=(self.stop, self.session), daemon=True)
+        self.summary: dict = {}
+        self.thread = threading.Thread(target=lambda: self.summary.update(self.server.run()), daemon=True)
         self.thread.start()
-        assert self.server.ready.wait(10)
 
     def close(self) -> None:
-        self.stop.set()
+        self.server.stop.request(RunOutcome.STOPPED, "test")
         self.thread.join(10)
-        self.session.close()
+        assert not self.thread.is_alive() and self.summary["outcome"] == RunOutcome.STOPPED
 
 
 @pytest.fixture
@@ -560,7 +562,7 @@ def test_train_with_remote_actors_survives_a_killed_inference_server(tmp_path, e
     full = json.loads(RunDir(run_dir).summary.read_text())
     versions = [c["policy_version"] for c in full["curve"]]
     assert max(versions) > min(versions) >= 0, "episodes never used newer weights"
-    server = json.loads((run_dir / "inference-0.json").read_text())  # the restarted server, at the end
+    server = json.loads(RunDir(run_dir).inference_summary("0").read_text())  # the restarted server, at the end
     assert server["requests"] > 0 and server["policy_version"] > before
     actors = [json.loads(p.read_text()) for p in sorted(RunDir(run_dir).root.rglob("actor-*.json"))]
     assert actors and all(a["bad_weights"] == 0 and a["episodes"] > 0 for a in actors)
