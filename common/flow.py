@@ -27,6 +27,7 @@ import msgpack
 import zenoh
 
 from common.keys import Keys
+from common.loglimit import RefusalLog
 from common.transport import DataPublisher
 from common.wire import VERSION, WireError, unpack_message
 
@@ -121,6 +122,7 @@ class FlowGate:
         self._flow: Flow | None = None
         self._since = -math.inf
         self.bad = 0
+        self.refusals = RefusalLog(log, f"actor {name}: bad flow messages")
         self.held_s = 0.0
         self.holds = 0
         self._logged = -math.inf
@@ -131,7 +133,7 @@ class FlowGate:
             flow = decode_flow(sample.payload.to_bytes())
         except WireError as exc:
             self.bad += 1
-            log.warning("actor %s: dropped a bad flow message: %s", self.name, exc)
+            self.refusals.warn("malformed", "actor %s: dropped a bad flow message: %s", self.name, exc)
             return
         with self._lock:
             self._flow, self._since = flow, time.monotonic()
@@ -170,3 +172,4 @@ class FlowGate:
 
     def close(self) -> None:
         self._sub.undeclare()
+        self.refusals.flush(force=True)

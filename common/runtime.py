@@ -48,6 +48,7 @@ import zenoh
 from common.cli import EXIT_INTERRUPTED, setup_logging
 from common.config import Config
 from common.keys import Keys
+from common.loglimit import RefusalLog
 from common.security import for_role
 from common.transport import DataPublisher, declare_alive, open_session
 from common.wire import WireError, decode_control
@@ -117,6 +118,7 @@ class ControlListener:
         self.name = f"{role}/{ident}"
         self.stop = stop
         self.bad = 0
+        self.refusals = RefusalLog(log, f"{self.name}: bad control messages")
         self._running = threading.Event()
         self._running.set()
         self._sub = session.declare_subscriber(keys.control, self._on_sample)
@@ -126,7 +128,7 @@ class ControlListener:
             msg = decode_control(sample.payload.to_bytes())
         except WireError as exc:
             self.bad += 1
-            log.warning("%s: ignored a bad control message: %s", self.name, exc)
+            self.refusals.warn("malformed", "%s: ignored a bad control message: %s", self.name, exc)
             return
         if msg.target not in self.targets:
             return
@@ -149,6 +151,7 @@ class ControlListener:
 
     def close(self) -> None:
         self._sub.undeclare()
+        self.refusals.flush(force=True)
 
 
 class RoleRuntime:

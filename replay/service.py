@@ -205,7 +205,9 @@ class ReplayService(Service):
     # -- ingest -----------------------------------------------------------------------------------------
     def _reject(self, sender: str, reason: str, detail: str) -> None:
         self.rejected[reason] += 1
-        self.refusals.warn(reason, sender, "replay: dropped a transition from '%s': %s", sender, detail)
+        self.refusals.warn(
+            reason, "replay: dropped a transition from '%s': %s", sender, detail, sender=sender
+        )
 
     def _store(self, msg: Any, raw: bytes, persist: bool) -> None:
         """Persist (when ingesting) and insert one accepted transition, and record it as delivered."""
@@ -337,7 +339,7 @@ class ReplayService(Service):
             req = decode_sample_request(payload)
         except WireError as exc:
             self.rejected["bad_sample_request"] += 1
-            log.warning("replay: bad sample request: %s", exc)
+            self.refusals.warn("bad_sample_request", "replay: bad sample request: %s", exc)
             return encode_retry(f"bad sample request: {exc}", 1.0), None
         sizes = self.storage.sizes()
         size = sizes["expert"] if req.phase == "pretrain" else sizes["expert"] + sizes["selfplay"]

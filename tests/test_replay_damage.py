@@ -85,7 +85,7 @@ def test_refusal_log_summarises_once_per_period(caplog):
     with caplog.at_level(logging.WARNING, logger="t"):
         for i in range(50):
             now[0] = i * 0.5  # 25 s of refusals
-            refusals.warn("malformed", f"s{i % 3}", "dropped one from %s", f"s{i % 3}")
+            refusals.warn("malformed", "dropped one from %s", f"s{i % 3}", sender=f"s{i % 3}")
         refusals.flush(force=True)
         refusals.flush(force=True)  # nothing new: no line
     lines = [r.getMessage() for r in caplog.records]
