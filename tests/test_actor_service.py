@@ -259,7 +259,7 @@ def test_learned_actor_weights_resend_viz_and_sigterm(harness_factory, tmp_path)
         server.join(timeout=5)
         assert not answers, "the actor never asked weights/latest a second time"
         weights_pub = DataPublisher(h.session, h.keys.weights)
-        weights_pub.wait_matched(10)
+        assert weights_pub.wait_matched(10)
         weights_pub.put(encode_weights(2, 20, agent.arch, agent.weights()))
         wait_for(
             lambda: any(v == 2 for _, v in received), 60, "a transition made with weights v2", h.proc, h.log
@@ -272,10 +272,13 @@ def test_learned_actor_weights_resend_viz_and_sigterm(harness_factory, tmp_path)
         latest.close()
     assert summary["bad_weights"] == 1 and summary["policy_version"] == 2 and summary["outcome"] == "stopped"
     assert summary["flushed"] and summary["unacked"] == 0 and summary["resent"] >= 1
-    versions = [v for _, v in received]
-    assert versions == sorted(versions) and set(versions) <= {1, 2}
-    unique = sorted({s for s, _ in received})
-    assert unique == list(range(summary["steps"]))
+    # a resend carries the version that chose the action; it may arrive after newer transitions (at-least-once:
+    # seq 0 is resent resend_seconds after its send, when a fast first episode may already have taken v2)
+    version_of: dict[int, int] = {}
+    assert all(version_of.setdefault(s, v) == v for s, v in received), received
+    assert list(version_of) == list(range(summary["steps"]))  # first arrivals in seq order, none missing
+    versions = list(version_of.values())
+    assert versions == sorted(versions) and set(versions) == {1, 2}  # never back to older weights
     assert "refused a weights message" in h.log.read_text()
     frames = rrd.with_name("viz.actor-0.rrd")
     assert frames.stat().st_size > 10_000
