@@ -161,6 +161,47 @@ def stack_observations(obs: Observation | Sequence[Observation]) -> tuple[np.nda
     return hm, ih, g.astype(bool)
 
 
+def snapshot(state: Mapping[str, torch.Tensor], prefix: str = "") -> dict[str, np.ndarray]:
+    """Private fp32, C-contiguous CPU copies of a module's tensors, keys ``prefix + name`` (never views of
+    the live parameters, so a snapshot can be encoded on another thread while training goes on)."""
+    return {
+        f"{prefix}{k}": v.detach()
+        .to("cpu", torch.float32)
+        .clone(memory_format=torch.contiguous_format)
+        .numpy()
+        for k, v in state.items()
+    }
+
+
+def check_weights_arch(arch: str | None, own: str) -> None:
+    """Weights of another architecture hash (when the message names one) are refused."""
+    if arch is not None and arch != own:
+        raise ValueError(f"weights arch {arch!r} does not match this policy's architecture {own!r}")
+
+
+def fitted_state(
+    own: Mapping[str, torch.Tensor],
+    tensors: Mapping[str, np.ndarray | torch.Tensor],
+    what: str,
+    prefix: str = "",
+) -> dict[str, torch.Tensor]:
+    """``tensors`` as a state dict for the module whose own is ``own`` (``what`` names it in errors): the
+    same names and shapes, else a ValueError naming the first misfits (``prefix``: the names' prefix there)."""
+    missing, unexpected = sorted(set(own) - set(tensors)), sorted(set(tensors) - set(own))
+    if missing or unexpected:
+        raise ValueError(f"weights do not fit {what}: missing {missing[:3]}, unexpected {unexpected[:3]}")
+    state = {}
+    for k, v in tensors.items():
+        # decoded wire arrays are read-only views of the message; torch wants writable memory
+        t = torch.as_tensor(v if isinstance(v, torch.Tensor) or v.flags.writeable else np.array(v))
+        if tuple(t.shape) != tuple(own[k].shape):
+            raise ValueError(
+                f"weights tensor '{prefix}{k}' has shape {tuple(t.shape)}, expected {tuple(own[k].shape)}"
+            )
+        state[k] = t
+    return state
+
+
 class Policy:
     """Networks + greedy chain: what an actor needs to act (``act``) and to take new weights."""
 
@@ -237,33 +278,13 @@ class Policy:
         return ActResult(actions.cpu().numpy(), q_values, explored)
 
     def weights(self) -> dict[str, np.ndarray]:
-        """A snapshot of the online networks: private fp32, C-contiguous CPU copies of their tensors (never
-        views of the live parameters, so it can be encoded on another thread while training goes on)."""
-        return {
-            k: v.detach().to("cpu", torch.float32).clone(memory_format=torch.contiguous_format).numpy()
-            for k, v in self.nets.state_dict().items()
-        }
+        """A snapshot of the online networks (``snapshot``)."""
+        return snapshot(self.nets.state_dict())
 
     def load_weights(self, tensors: Mapping[str, np.ndarray | torch.Tensor], arch: str | None = None) -> None:
         """Replace the online weights; ``arch`` (the message's hash), when given, must equal this policy's."""
-        if arch is not None and arch != self.arch:
-            raise ValueError(f"weights arch {arch!r} does not match this policy's architecture {self.arch!r}")
-        own = self.nets.state_dict()
-        missing, unexpected = sorted(set(own) - set(tensors)), sorted(set(tensors) - set(own))
-        if missing or unexpected:
-            raise ValueError(
-                f"weights do not fit the networks: missing {missing[:3]}, unexpected {unexpected[:3]}"
-            )
-        state = {}
-        for k, v in tensors.items():
-            # decoded wire arrays are read-only views of the message; torch wants writable memory
-            t = torch.as_tensor(v if isinstance(v, torch.Tensor) or v.flags.writeable else np.array(v))
-            if tuple(t.shape) != tuple(own[k].shape):
-                raise ValueError(
-                    f"weights tensor '{k}' has shape {tuple(t.shape)}, expected {tuple(own[k].shape)}"
-                )
-            state[k] = t
-        self.nets.load_state_dict(state)
+        check_weights_arch(arch, self.arch)
+        self.nets.load_state_dict(fitted_state(self.nets.state_dict(), tensors, "the networks"))
 
 
 class Agent(Policy):

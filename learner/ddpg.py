@@ -37,7 +37,15 @@ from common.config import Config
 from common.masks import action_mask
 from common.schema import WireSpec
 from common.transition import Observation, TransitionBatch, in_hand_channels
-from learner.agent import ActResult, random_actions, stack_observations
+from learner.agent import (
+    ActResult,
+    Agent,
+    check_weights_arch,
+    fitted_state,
+    random_actions,
+    snapshot,
+    stack_observations,
+)
 from learner.batches import batch_arrays
 from learner.losses import bootstrap, huber_td
 from learner.optim import autocast, clamp_gradients, resolve_device, resolve_precision
@@ -244,31 +252,14 @@ class DDPGPolicy:
         return ActResult(actions, [], explored)
 
     def weights(self) -> dict[str, np.ndarray]:
-        """A private fp32 CPU snapshot of the actor network (what actors run), keys ``actor.*``."""
-        return {
-            f"actor.{k}": v.detach().to("cpu", torch.float32).clone().numpy()
-            for k, v in self.nets.actor.state_dict().items()
-        }
+        """A snapshot of the actor network (what actors run), keys ``actor.*`` (``learner.agent.snapshot``)."""
+        return snapshot(self.nets.actor.state_dict(), "actor.")
 
     def load_weights(self, tensors: Mapping[str, np.ndarray | torch.Tensor], arch: str | None = None) -> None:
         """Load the actor network from ``actor.*`` tensors (a weights message or a checkpoint's nets)."""
-        if arch is not None and arch != self.arch:
-            raise ValueError(f"weights arch {arch!r} does not match this policy's architecture {self.arch!r}")
-        own = self.nets.actor.state_dict()
+        check_weights_arch(arch, self.arch)
         mine = {k[len("actor.") :]: v for k, v in tensors.items() if k.startswith("actor.")}
-        if set(mine) != set(own):
-            missing, unexpected = sorted(set(own) - set(mine)), sorted(set(mine) - set(own))
-            raise ValueError(
-                f"weights do not fit the DDPG actor: missing {missing[:3]}, unexpected {unexpected[:3]}"
-            )
-        state = {}
-        for k, v in mine.items():
-            t = torch.as_tensor(v if isinstance(v, torch.Tensor) or v.flags.writeable else np.array(v))
-            if tuple(t.shape) != tuple(own[k].shape):
-                raise ValueError(
-                    f"weights tensor 'actor.{k}' has shape {tuple(t.shape)}, expected {tuple(own[k].shape)}"
-                )
-            state[k] = t
+        state = fitted_state(self.nets.actor.state_dict(), mine, "the DDPG actor", "actor.")
         self.nets.actor.load_state_dict(state)
 
 
@@ -334,24 +325,6 @@ class DDPGAgent(DDPGPolicy):
         out = dict(zip(names, values, strict=True))
         return out | {"step": float(self.step), "expert_fraction": float(batch.expert.mean())}
 
-    def state_dict(self) -> dict:
-        """Networks, targets, optimisers and the step counter (for checkpoints)."""
-        return {
-            "arch": self.arch,
-            "step": self.step,
-            "nets": self.nets.state_dict(),
-            "target": self.target.state_dict(),
-            "optimizers": [opt.state_dict() for opt in self.optimizers],
-        }
-
-    def load_state_dict(self, state: Mapping) -> None:
-        """Restore a ``state_dict``; refuses one of another architecture."""
-        if state.get("arch") != self.arch:
-            raise ValueError(
-                f"checkpoint arch {state.get('arch')!r} does not match this agent's {self.arch!r}"
-            )
-        self.nets.load_state_dict(state["nets"])
-        self.target.load_state_dict(state["target"])
-        for opt, s in zip(self.optimizers, state["optimizers"], strict=True):
-            opt.load_state_dict(copy.deepcopy(s))
-        self.step = int(state["step"])
+    # the checkpoint layout (arch, step, nets, target, optimizers) is the Q agent's, kept in one place
+    state_dict = Agent.state_dict
+    load_state_dict = Agent.load_state_dict
