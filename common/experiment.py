@@ -38,6 +38,7 @@ import yaml
 from common.cli import command
 from common.config import ConfigError, load_config
 from common.episodes import moving_average, read_episodes
+from common.rundir import RunDir
 
 ROOT = Path(__file__).resolve().parents[1]  # the YAMLs name run configs relative to it
 EXPERIMENTS_DIR = ROOT / "deploy" / "experiments"
@@ -235,7 +236,7 @@ def execute(
     summary = _last_json(_call(_cli("train", *train, "--json"), log))
     train_s = time.monotonic() - t0
     episodes = _scaled(exp.eval_episodes, scale, 10)
-    ev = ["--checkpoint", str(run_dir / "learner.ckpt"), "--task", run.task, "--episodes", str(episodes)]
+    ev = ["--checkpoint", str(RunDir(run_dir).checkpoint), "--task", run.task, "--episodes", str(episodes)]
     evaluation = _last_json(_call(_cli("eval", *ev, "--seed", str(10_000 + run.seed), "--json"), log))
     result = {
         "task": run.task,
@@ -253,7 +254,7 @@ def curves(out: Path, runs: list[Run], window: int) -> dict[tuple[str, str], np.
     """(task, algorithm) → (seeds, episodes) moving-average success, cut to the shortest seed's length."""
     grouped: dict[tuple[str, str], list[np.ndarray]] = {}
     for run in runs:
-        path = out / "runs" / run.name / "episodes.csv"
+        path = RunDir(out / "runs" / run.name).episodes
         if path.is_file():
             success = read_episodes(path)["success"]
             if len(success):

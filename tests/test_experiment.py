@@ -12,6 +12,7 @@ import pytest
 from common.config import ConfigError, load_config
 from common.episodes import EpisodeLog, EpisodeRecord
 from common.experiment import EXPERIMENTS_DIR, experiment_main, load_experiment, plan, report
+from common.rundir import RunDir
 
 NAMES = sorted(p.stem for p in EXPERIMENTS_DIR.glob("*.yaml"))
 
@@ -93,7 +94,7 @@ def test_report_mean_and_spread_over_seeds_from_episode_records(tmp_path):
         n = 40 if run.seed == 0 else 30  # curves are cut to the shortest seed
         succ = (rng.random(n) < p).astype(int).tolist()
         (tmp_path / "runs" / run.name).mkdir(parents=True)
-        _records(tmp_path / "runs" / run.name / "episodes.csv", succ)
+        _records(RunDir(tmp_path / "runs" / run.name).episodes, succ)
         results.append(
             {
                 "task": "2s",
