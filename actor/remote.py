@@ -37,7 +37,7 @@ from common.transport import query_once
 from common.wire import WireError, WireSpec
 from learner.agent import ActResult, random_actions
 
-log = logging.getLogger("asrse3.actor.remote")
+log = logging.getLogger(__name__)
 
 AVOID_SECONDS = 5.0
 WAIT_SECONDS = 0.2
