@@ -202,14 +202,22 @@ def fitted_state(
     return state
 
 
-class Policy:
-    """Networks + greedy chain: what an actor needs to act (``act``) and to take new weights."""
+class ActingBase:
+    """What every policy shares (the greedy chain's and DDPG's): the config, the action grid, and the device
+    and autocast precision resolved from ``learner.device`` / ``learner.precision`` unless given."""
 
     def __init__(self, cfg: Config, device: str | None = None, precision: str | None = None) -> None:
         self.cfg = cfg
         self.grid = grid_from_config(cfg.env)
         self.device = resolve_device(device or cfg.learner.device)
         self.amp = resolve_precision(precision or cfg.learner.precision, self.device)
+
+
+class Policy(ActingBase):
+    """Networks + greedy chain: what an actor needs to act (``act``) and to take new weights."""
+
+    def __init__(self, cfg: Config, device: str | None = None, precision: str | None = None) -> None:
+        super().__init__(cfg, device, precision)
         self.arch = arch_hash(cfg)
         self.nets = build_networks(cfg).to(self.device)
         if self.device.type == "cpu":

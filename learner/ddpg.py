@@ -32,12 +32,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from common.actions import ActionGrid, grid_from_config
+from common.actions import ActionGrid
 from common.config import Config
 from common.masks import action_mask
 from common.schema import WireSpec
 from common.transition import Observation, TransitionBatch, in_hand_channels
 from learner.agent import (
+    ActingBase,
     ActResult,
     Agent,
     check_weights_arch,
@@ -48,7 +49,7 @@ from learner.agent import (
 )
 from learner.batches import batch_arrays
 from learner.losses import bootstrap, huber_td
-from learner.optim import autocast, clamp_gradients, resolve_device, resolve_precision
+from learner.optim import autocast, clamp_gradients
 
 HEIGHT_SCALE = 100.0  # heightmap and in-hand metres → centimetres at the input (values ~0–10, not ~0–0.1)
 PAPER_BLOCKS = (3, 4, 6, 3)  # ResNet-34
@@ -212,14 +213,11 @@ def snap_to_mask(action: np.ndarray, allowed: np.ndarray) -> np.ndarray:
     return out
 
 
-class DDPGPolicy:
+class DDPGPolicy(ActingBase):
     """DDPG's acting side: the actor network, the scaling to the grid, noise, ε and the mask."""
 
     def __init__(self, cfg: Config, device: str | None = None, precision: str | None = None) -> None:
-        self.cfg = cfg
-        self.grid = grid_from_config(cfg.env)
-        self.device = resolve_device(device or cfg.learner.device)
-        self.amp = resolve_precision(precision or cfg.learner.precision, self.device)
+        super().__init__(cfg, device, precision)
         self.arch = ddpg_arch(cfg)
         self.nets = DDPGNets(cfg).to(self.device)
 
