@@ -56,7 +56,10 @@ def test_train_runs_restarts_an_actor_and_stops_on_budget(tmp_path, expert_file)
         "learner.batch_size=8",
         "replay.min_size=8",
     )
-    cmd = train_command(run_dir, expert_file, "--actors", "2", "--minutes", "1.5", "--json", sets=sets)
+    # an episode budget (self-play starts only after pretraining, however long the roles take to start on a
+    # busy machine); the time budget is only a bound here (test_launch and test_slurm stop on one)
+    budget = ("--episodes", "10", "--minutes", "6")
+    cmd = train_command(run_dir, expert_file, "--actors", "2", *budget, "--json", sets=sets)
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline, picture = time.monotonic() + 90, {"alive": []}
@@ -76,7 +79,7 @@ def test_train_runs_restarts_an_actor_and_stops_on_budget(tmp_path, expert_file)
         assert pids, "no process of actor 1 found"
         for pid in pids:
             os.kill(pid, signal.SIGKILL)
-        out, err = proc.communicate(timeout=240)
+        out, err = proc.communicate(timeout=420)
     finally:
         if proc.poll() is None:  # a failed assertion: SIGKILL the supervisor, its roles must follow
             proc.kill()
@@ -86,8 +89,7 @@ def test_train_runs_restarts_an_actor_and_stops_on_budget(tmp_path, expert_file)
                 time.sleep(0.5)
     assert proc.returncode == 0, err[-3000:]
     summary = json.loads(out.strip().splitlines()[-1])
-    assert summary["stop_reason"].startswith("time budget")
-    assert summary["episodes"] > 0
+    assert summary["stop_reason"].startswith("episode budget") and summary["episodes"] >= 10, summary
     assert summary["restarts"]["actor-1"] >= 1 and summary["restarts"]["learner"] == 0
     full = json.loads(RunDir(run_dir).summary.read_text())
     assert full["learner"].get("step", 0) > 0, "the learner never reported a training step"
