@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import time
@@ -112,6 +113,25 @@ def test_control_listener_obeys_only_its_own_targets(hub):
     finally:
         pub.close()
         listener.close()
+
+
+def test_a_flood_of_bad_control_messages_logs_a_bounded_number_of_lines(hub, caplog):
+    session, _ = hub
+    keys = Keys("ctl-flood")
+    listener = ControlListener(session, keys, "actor", 3, Stop())
+    pub = DataPublisher(session, keys.control)
+    try:
+        assert pub.wait_matched(5)
+        with caplog.at_level(logging.WARNING, logger="common.runtime"):
+            for _ in range(300):
+                pub.put(b"not a control message")
+            _wait(lambda: listener.bad == 300, 10, "300 bad messages")
+            listener.close()  # the summary of what was counted, not logged
+    finally:
+        pub.close()
+    lines = [r.getMessage() for r in caplog.records if r.name == "common.runtime"]
+    assert len(lines) == listener.refusals.first + 1, lines[-3:]
+    assert "actor/3: bad control messages: 290 more not logged one by one" in lines[-1]
 
 
 def test_actor_constructor_failing_after_its_token_leaves_no_session_or_token(hub, monkeypatch):
