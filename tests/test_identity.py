@@ -1,6 +1,7 @@
 """Actor ids and incarnations without a supervisor (common/identity.py), with real Zenoh sessions on loopback."""
 
 import threading
+import time
 
 import pytest
 from conftest import free_port, tiny_config
@@ -63,6 +64,13 @@ def _client(port: int):
     )
 
 
+def _wait_gone(session, key: str, timeout: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout
+    while any(r.ok is not None for r in session.liveliness().get(key, timeout=1.0)):
+        assert time.monotonic() < deadline, f"{key} still alive {timeout} s after it was undeclared"
+        time.sleep(0.1)
+
+
 def test_concurrent_claims_get_distinct_lowest_free_ids():
     port = free_port()
     router = open_session(
@@ -90,6 +98,8 @@ def test_concurrent_claims_get_distinct_lowest_free_ids():
         alive2.undeclare()
         winner = next(i for i, (ident, _) in results.items() if ident == 3)
         results[winner][1].undeclare()
+        # leaving is done when the router has told the others: claim only once the winner no longer sees id 2
+        _wait_gone(sessions[winner], keys.alive("actor", "2"))
         ident, token = claim_actor_id(sessions[winner], keys, settle=0.5)
         assert ident == 2
         token.undeclare()
