@@ -19,7 +19,8 @@ def format_seconds(seconds: float) -> str:
 class Progress:
     """Prints ``label done/total unit  rate unit/s  ETA  extra`` at most every ``interval`` seconds.
 
-    On a terminal the line is redrawn in place; in a log file each update is its own line.
+    On a terminal the line is redrawn in place; in a log file each update is its own line. Work measured in
+    seconds (a time budget) shows no rate: a clock always runs at 1 s/s, so the fields carry the rates.
     """
 
     def __init__(
@@ -42,8 +43,9 @@ class Progress:
         rate = (done - self._start_done) / elapsed
         eta = (self.total - done) / rate if rate > 0 else float("inf")
         extra = "  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in fields.items())
+        rate_text = "" if self.unit == "s" else f"{rate:.2f} {self.unit}/s  "
         line = (
-            f"{self.label} {done}/{self.total} {self.unit}  {rate:.2f} {self.unit}/s  "
+            f"{self.label} {done}/{self.total} {self.unit}  {rate_text}"
             f"ETA {format_seconds(eta)}  elapsed {format_seconds(elapsed)}  {extra}".rstrip()
         )
         tty = getattr(self.stream, "isatty", lambda: False)()
