@@ -106,7 +106,8 @@ def _work(episode: int) -> EpisodeResult:
 
 
 def _progress_fields(tried: int, valid: int) -> dict[str, str | int]:
-    return {"valid_rate": f"{100.0 * valid / max(tried, 1):.1f}%", "episodes": tried}
+    """Counts of this invocation; a rerun over a complete file tried nothing, so it has no rate to show."""
+    return {"valid_rate": f"{100.0 * valid / tried:.1f}%" if tried else "n/a", "episodes": tried}
 
 
 def dataset_header(cfg: Config, seed: int) -> dict[str, Any]:
