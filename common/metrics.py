@@ -127,8 +127,6 @@ class MetricsRecorder:
             else:
                 step = self.learner_step
             self._write(role, ident, wall_time, step, values)
-            if time.monotonic() - self._last_flush >= self.flush_seconds:
-                self._flush()
 
     def _on_episode(self, values: dict[str, float]) -> int:
         for key in _ACTOR_SKIP:
@@ -169,6 +167,12 @@ class MetricsRecorder:
     def flush(self) -> None:
         with self.lock:
             self._flush()
+
+    def flush_if_due(self) -> None:
+        """Flush (and fsync the state file) when ``flush_seconds`` have passed: called from the owner's loop,
+        never from the Zenoh callback that feeds ``on_stats``, which must not block on the disk."""
+        if time.monotonic() - self._last_flush >= self.flush_seconds:
+            self.flush()
 
     def close(self) -> None:
         with self.lock:
@@ -242,7 +246,9 @@ def metrics_main(argv: list[str] | None = None) -> int:
     sub = subscribe(session, Keys(cfg.run.name), recorder)
     print(f"asrse3 metrics: recording run '{cfg.run.name}' into {recorder.dir}", flush=True)
     try:
-        stop.wait(args.seconds or None)
+        deadline = time.monotonic() + args.seconds if args.seconds else float("inf")
+        while not stop.wait(min(1.0, max(deadline - time.monotonic(), 0.0))) and time.monotonic() < deadline:
+            recorder.flush_if_due()
     finally:
         sub.undeclare()
         session.close()

@@ -371,6 +371,7 @@ class Supervisor:
         for server in self.inference:
             self._watch(server)
         actors_running = [self._watch(a) for a in self.actors]
+        self.recorder.flush_if_due()
         snap = self.stats.snapshot()
         elapsed = time.monotonic() - t0
         learner = snap["learner"]

@@ -4,6 +4,7 @@ the tensorboard package reads back, and a second recorder on the same folder con
 from __future__ import annotations
 
 import csv
+import json
 import math
 import time
 from pathlib import Path
@@ -137,7 +138,6 @@ def test_recorder_restarts_counting_when_state_is_corrupt(tmp_path):
 @pytest.mark.slow
 def test_short_run_and_its_continuation_leave_metrics_plots_and_recordings(tmp_path, expert_file):
     """A real ``asrse3 train`` (replay, learner, one actor) recording Rerun into its run folder, run twice."""
-    import json
     import subprocess
 
     from conftest import ROOT, train_command
@@ -178,3 +178,14 @@ def test_short_run_and_its_continuation_leave_metrics_plots_and_recordings(tmp_p
     assert actor["/actor/0/in_hand"][1] == {"wall_time"} and "/actor/0/levels" in actor
     supervisor = recording_chunks(run.recordings / "ci-metrics.supervisor-0.rrd")
     assert "wall_time" in supervisor["/actors/success_rate"][1] and "/actors/episode_length" in supervisor
+
+
+def test_stats_callback_never_flushes_the_owner_loop_does(tmp_path):
+    """``on_stats`` runs in a Zenoh callback: it must not touch the disk; ``flush_if_due`` (the loop) does."""
+    out = tmp_path / "metrics"
+    rec = MetricsRecorder(out, flush_seconds=0.0)
+    rec.on_stats("actor", "0", time.time(), _episode(True, 0))
+    assert not (out / "state.json").exists(), "the callback wrote the state file"
+    rec.flush_if_due()
+    assert json.loads((out / "state.json").read_text())["episodes"] == 1
+    rec.close()
