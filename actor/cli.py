@@ -96,7 +96,7 @@ def actor_main(argv: list[str] | None = None) -> int:
     """``asrse3 actor --config C [--set K=V] --id I|auto [--incarnation K|auto] [--run-dir D] [--policy P]``."""
     from actor.service import ActorService
     from common import identity
-    from common.runtime import run_role
+    from common.runtime import Stop, run_role
 
     ap = role_parser(
         "asrse3 actor",
@@ -121,15 +121,18 @@ def actor_main(argv: list[str] | None = None) -> int:
     cfg = load_args_config(args)
     run_dir = RunDir(args.run_dir) if args.run_dir else None
     ident = identity.resolve(cfg, args.id, args.incarnation, args.run_dir)
-    try:
-        return run_role(
-            lambda stop: ActorService(
-                cfg, ident.actor_id, ident.incarnation, args.policy, run_dir=run_dir, stop=stop
-            ),
-            args.json,
+
+    def make(stop: Stop) -> ActorService:
+        service = ActorService(
+            cfg, ident.actor_id, ident.incarnation, args.policy, run_dir=run_dir, stop=stop
         )
+        service.runtime.push(ident, "close")  # the id claim ends with the role's bounded teardown
+        return service
+
+    try:
+        return run_role(make, args.json)
     finally:
-        ident.close()
+        ident.close()  # when the service failed to start
 
 
 @command("asrse3 eval")

@@ -40,6 +40,7 @@ log = logging.getLogger(__name__)
 AUTO = "auto"
 MAX_INCARNATION = 2**53 - 1
 CLAIM_ROLE = "actor-claim"
+CLAIM_CLOSE_SECONDS = 5.0
 RANK_VARIABLES = ("SLURM_PROCID", "JOB_COMPLETION_INDEX")
 
 
@@ -158,11 +159,14 @@ class Identity:
         self.actor_id, self.incarnation, self._claim = actor_id, incarnation, claim
 
     def close(self) -> None:
+        from common.transport import close_within
+
         if self._claim is not None:
             session, token = self._claim
-            token.undeclare()
-            session.close()
             self._claim = None
+            token.undeclare()
+            if not close_within(session, CLAIM_CLOSE_SECONDS):
+                log.warning("the id claim's zenoh session did not close within %.0f s", CLAIM_CLOSE_SECONDS)
 
 
 def resolve(cfg: Any, id_arg: str, incarnation_arg: str, run_dir: str | Path | None = None) -> Identity:

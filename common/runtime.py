@@ -29,15 +29,22 @@ returns its summary dict with an ``outcome``; its CLI is a few lines::
 - ``RunOutcome`` is what every role reports (summary ``outcome``, its last log line, its exit code); the
   supervisor reads exit codes through ``RunOutcome.from_exit_code``.
 - ``Periodic`` declares a cadence (every N seconds, or every N of any counter) once.
+- Teardown is bounded: the Zenoh session closes within ``SESSION_CLOSE_SECONDS`` (zenoh 1.10's close can
+  stall, ``common.transport.close_within``), and ``run_role`` ends the process ``TEARDOWN_SECONDS`` after a
+  stop (or the start of the teardown) whatever still blocks, after writing every thread's stack to stderr.
+  What a role must keep is durable before it acknowledges or reports it, so leaving early loses nothing.
 """
 
 from __future__ import annotations
 
 import contextlib
 import enum
+import faulthandler
 import json
 import logging
+import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -50,12 +57,15 @@ from common.config import Config
 from common.keys import Keys
 from common.loglimit import RefusalLog
 from common.security import for_role
-from common.transport import DataPublisher, declare_alive, open_session
+from common.transport import DataPublisher, close_stalled, close_within, declare_alive, open_session
 from common.wire import WireError, decode_control
 
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
+
+SESSION_CLOSE_SECONDS = 5.0
+TEARDOWN_SECONDS = 30.0  # from a stop to the process's end, at most (Slurm and the supervisor wait longer)
 
 
 class RunOutcome(enum.StrEnum):
@@ -90,6 +100,7 @@ class Stop(threading.Event):
         super().__init__()
         self.outcome: RunOutcome | None = None
         self.reason = ""
+        self.closing = threading.Event()  # the role began its teardown (stopped or not): run_role bounds it
 
     def request(self, outcome: RunOutcome = RunOutcome.STOPPED, reason: str = "") -> None:
         if self.outcome is None:
@@ -174,7 +185,8 @@ class RoleRuntime:
         self.stack = contextlib.ExitStack()
         with self.guard():
             if session is None:  # secure profile: the role's own user unless the config names one
-                session = self.push(open_session(for_role(cfg.transport, role, ident)), "close")
+                session = open_session(for_role(cfg.transport, role, ident))
+                self.stack.callback(close_session, session, f"{role}/{ident}")
             self.session = session
             self.control = self.enter(ControlListener(self.session, self.keys, role, ident, self.stop))
             self.stats = self.push(
@@ -215,7 +227,50 @@ class RoleRuntime:
         return self.stop.outcome or RunOutcome.STOPPED
 
     def close(self) -> None:
+        self.stop.closing.set()
         self.stack.close()
+
+
+def close_session(session: zenoh.Session, name: str) -> None:
+    """Close a role's session, waiting at most ``SESSION_CLOSE_SECONDS``; a stalled close is logged and left
+    behind (``run_role`` then ends the process without the interpreter's exit, which would block on it)."""
+    if not close_within(session, SESSION_CLOSE_SECONDS):
+        log.warning(
+            "%s: the zenoh session did not close within %.0f s; leaving it (the process exits without it)",
+            name,
+            SESSION_CLOSE_SECONDS,
+        )
+
+
+def bound_teardown(stop: Stop, seconds: float) -> threading.Thread:
+    """A daemon thread that ends the process ``seconds`` after ``stop`` is set or the teardown began, with
+    the stop's exit code, after writing every thread's stack to stderr (so a hang can be diagnosed)."""
+
+    def watch() -> None:
+        while not (stop.wait(0.5) or stop.closing.is_set()):
+            pass
+        time.sleep(seconds)
+        code = (stop.outcome or RunOutcome.STOPPED).exit_code
+        log.error(
+            "still running %.0f s after the stop (%s); thread stacks follow, then exit %d without the rest of "
+            "the teardown",
+            seconds,
+            stop.reason or "teardown",
+            code,
+        )
+        faulthandler.dump_traceback(sys.stderr, all_threads=True)
+        _exit_now(code)
+
+    thread = threading.Thread(target=watch, name="teardown-deadline", daemon=True)
+    thread.start()
+    return thread
+
+
+def _exit_now(code: int) -> None:
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 class Service:
@@ -264,6 +319,7 @@ def run_role(make: Callable[[Stop], RoleService], as_json: bool) -> int:
     it, log and optionally print its summary; the exit code is the outcome's."""
     setup_logging()
     stop = install_stop_signals(Stop())
+    bound_teardown(stop, TEARDOWN_SECONDS)
     service = make(stop)
     try:
         summary = service.run()
@@ -278,4 +334,6 @@ def run_role(make: Callable[[Stop], RoleService], as_json: bool) -> int:
     )
     if as_json:
         print(json.dumps(summary, default=str), flush=True)
+    if close_stalled():  # the interpreter's exit would wait on the stalled session again
+        _exit_now(outcome.exit_code)
     return outcome.exit_code

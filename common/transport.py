@@ -254,6 +254,14 @@ def declare_alive(session: zenoh.Session, keys: Keys, role: str, ident: str | in
     return session.liveliness().declare_token(keys.alive(role, ident))
 
 
+_STALLED = threading.Event()  # a close_within in this process gave up on its session
+
+
+def close_stalled() -> bool:
+    """Whether a ``close_within`` in this process gave up: a normal interpreter exit would block on it."""
+    return _STALLED.is_set()
+
+
 def close_within(session: zenoh.Session, seconds: float) -> bool:
     """Close ``session`` on a helper thread, waiting at most ``seconds``; False when it did not close in time.
 
@@ -271,7 +279,10 @@ def close_within(session: zenoh.Session, seconds: float) -> bool:
             log.warning("zenoh session close failed: %s", exc)
 
     threading.Thread(target=close, name="zenoh-close", daemon=True).start()
-    return closed.wait(seconds)
+    if closed.wait(seconds):
+        return True
+    _STALLED.set()
+    return False
 
 
 def _open_router_file(path: str) -> zenoh.Session:

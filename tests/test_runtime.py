@@ -5,7 +5,9 @@
 - an actor, replay or learner whose constructor fails mid-way (after its session, and for the actor its
   liveliness token, exist) leaves no session, no token and no open file behind;
 - the replay stops on SIGTERM (outcome ``stopped``, exit 0), on SIGINT (``interrupted``, exit 130) and on a
-  control ``stop``, reporting the outcome the same way as every role (the summary's ``outcome``).
+  control ``stop``, reporting the outcome the same way as every role (the summary's ``outcome``);
+- a role whose teardown hangs still ends within ``TEARDOWN_SECONDS`` of its stop, or of the start of its
+  teardown when it finished by itself, with the outcome's exit code and every thread's stack on stderr.
 """
 
 from __future__ import annotations
@@ -14,11 +16,13 @@ import json
 import logging
 import os
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
-from conftest import start_cli, tiny_config
+from conftest import ROOT, start_cli, tiny_config
 
 from common.config import TransportConfig
 from common.keys import Keys
@@ -233,3 +237,50 @@ def test_replay_reports_its_typed_outcome(tmp_path, port, how, code, outcome):
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["outcome"] == outcome and summary["sizes"] == {"expert": 0, "selfplay": 0}
     assert f"outcome {outcome}" in err
+
+
+# A role whose close never returns (what a stalled zenoh close or a stuck thread looks like to run_role).
+_HANGING_ROLE = """
+import sys, threading
+from common import runtime
+runtime.TEARDOWN_SECONDS = 1.0
+
+class HangsInClose:
+    def __init__(self, stop):
+        self.stop = stop
+    def run(self):
+        if sys.argv[1] == "finish":
+            return {"outcome": "finished"}
+        print("running", flush=True)
+        self.stop.wait()
+        return {"outcome": "stopped"}
+    def close(self):
+        self.stop.closing.set()
+        threading.Event().wait()
+
+sys.exit(runtime.run_role(HangsInClose, False))
+"""
+
+
+@pytest.mark.parametrize("how", ["sigterm", "finish"])
+def test_a_role_whose_teardown_hangs_still_exits_with_its_stacks_on_stderr(how):
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _HANGING_ROLE, how],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        if how == "sigterm":
+            assert proc.stdout.readline().strip() == "running"
+            proc.send_signal(signal.SIGTERM)
+        start = time.monotonic()
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert time.monotonic() - start < 10
+    assert "still running 1 s after the stop" in err
+    assert "in close" in err and "Thread" in err  # faulthandler's dump names the blocked frame
