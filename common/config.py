@@ -114,7 +114,7 @@ class AgentConfig:
 @dataclass
 class LearnerConfig:
     device: str = "auto"  # "auto", "cpu", "cuda"
-    precision: str = "auto"  # "auto" (bf16 autocast on CPU, fp32 on CUDA), "fp32", "bf16"
+    precision: str = "auto"  # "auto" (fp32 on CUDA; bf16 autocast on a CPU with native bf16), "fp32", "bf16"
     lr: float = 5e-5  # Adam learning rate
     weight_decay: float = 1e-5  # Adam L2 weight decay
     grad_clamp: float = 1.0  # every gradient element is clamped to [-grad_clamp, grad_clamp]

@@ -1,9 +1,10 @@
 """Device, precision and optimiser choices of docs/method.md §5 and docs/design.md §6.
 
 Adam per network with coupled L2 weight decay (torch's ``Adam(weight_decay=…)``) and element-wise gradient
-clamping. Precision ``auto`` means bf16 autocast on CPU (measured ~3× faster than fp32 on this CPU class) and
-plain fp32 on CUDA, as the paper trained; ``bf16`` selects autocast on either. The Q outputs and every loss
-stay in fp32.
+clamping. Precision ``auto`` means plain fp32 on CUDA, as the paper trained, and on a CPU bf16 autocast where
+the CPU computes bf16 natively (AVX-512 BF16/AMX on x86: measured 2.9× faster than fp32 on such a Xeon) and
+fp32 where it does not (an AVX2-only CPU emulates bf16 and runs slower than fp32); ``bf16`` selects autocast
+on either. The Q outputs and every loss stay in fp32.
 """
 
 from __future__ import annotations
@@ -27,10 +28,16 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
+def cpu_has_native_bf16() -> bool:
+    """Whether oneDNN runs bf16 natively on this CPU (torch's own check: AVX-512 BF16/AMX, or Arm BF16)."""
+    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    return bool(check is not None and torch.backends.mkldnn.is_available() and check())
+
+
 def resolve_precision(precision: str, device: torch.device) -> torch.dtype | None:
-    """The autocast dtype on ``device``: bf16 for ``bf16`` and for ``auto`` on CPU, None (plain fp32) for
-    ``fp32`` and for ``auto`` on CUDA."""
-    if precision == "bf16" or (precision == "auto" and device.type == "cpu"):
+    """The autocast dtype on ``device``: bf16 for ``bf16`` and for ``auto`` on a CPU with native bf16, None
+    (plain fp32) for ``fp32``, for ``auto`` on CUDA and for ``auto`` on a CPU without native bf16."""
+    if precision == "bf16" or (precision == "auto" and device.type == "cpu" and cpu_has_native_bf16()):
         return torch.bfloat16
     if precision in ("fp32", "auto"):
         return None

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 import zenoh
 
 from common.actions import grid_from_config
@@ -153,8 +154,8 @@ class LearnerService(Service):
             self.source = ReplayBatches(
                 rt.session, rt.keys, self.spec, lc.batch_size, lc.pretrain_steps, timeout=5.0
             )
-            # CPU actors run the chain in bf16 autocast unless learner.precision is fp32: bf16 weights suffice
-            bf16 = cfg.learner.precision != "fp32"
+            # actors run the chain in the learner's autocast: bf16 weights suffice when that is bf16
+            bf16 = self.agent.amp is torch.bfloat16
             self.weights = rt.enter(
                 WeightsServer(rt.session, rt.keys, self.agent.arch, cfg.transport.zstd, bf16)
             )
