@@ -31,13 +31,15 @@ from learner.checkpoint import read_header
 from learner.pretrain import pretrain
 
 
-def ensure_expert(path: Path, transitions: int, seed: int) -> Path:
+def ensure_expert(path: Path, transitions: int, seed: int, task: str = "2s", space: str = "xyt") -> Path:
+    """``path``, made (or completed) by ``asrse3 expert`` with ``transitions`` of ``task`` in the action space
+    ``space`` unless it holds them already."""
     if path.exists():
         scan = scan_dataset(path)
         if scan.rows >= transitions and scan.torn is None:
             return path
-    cmd = [sys.executable, "-m", "common.cli", "expert", "--task", "2s", "--transitions", str(transitions)]
-    cmd += ["--seed", str(seed), "--workers", "2", "--out", str(path)]
+    cmd = [sys.executable, "-m", "common.cli", "expert", "--task", task, "--transitions", str(transitions)]
+    cmd += ["--action-space", space, "--seed", str(seed), "--workers", "2", "--out", str(path)]
     print("generating expert data:", " ".join(cmd), flush=True)
     subprocess.run(cmd, check=True)
     return path
