@@ -51,12 +51,12 @@ def _self_play(task: str, sets: list[str], expert: Path, run_dir: Path, args: ar
         "--expert",
         str(expert),
     ]
-    cmd += ["--run-dir", str(run_dir), "--minutes", str(args.minutes), "--actors", str(args.actors), "--json"]
+    cmd += ["--run-dir", str(run_dir), "--minutes", str(args.minutes), "--actors", str(args.actors)]
     for setting in sets:
         cmd += ["--set", setting]
     print(f"{task}: self-play for {args.minutes} min: {' '.join(cmd)}", flush=True)
-    done = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True, check=True)
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    subprocess.run(cmd, cwd=ROOT, check=True)
+    return json.loads(RunDir(run_dir).summary.read_text())
 
 
 def _settings(task: str, args: argparse.Namespace) -> list[str]:
@@ -95,7 +95,9 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
         "after_pretrain": after_pretrain,
         "selfplay_s": selfplay_s,
         "selfplay_episodes": train["episodes"],
-        "selfplay_success": train.get("success"),
+        "selfplay_success": train["success_rate"],
+        "actor_hold_s": train["replay"]["actor_hold_s"],
+        "learner_wait_s": train["replay"]["learner_wait_s"],
         "learner_step": train["learner"]["step"],
         "samples_per_insert": train["replay"]["samples_per_insert"],
         "after_selfplay": after_selfplay,
