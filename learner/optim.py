@@ -2,7 +2,7 @@
 
 Adam per network with coupled L2 weight decay (torch's ``Adam(weight_decay=…)``) and element-wise gradient
 clamping. Precision ``auto`` means plain fp32 on CUDA, as the paper trained, and on a CPU bf16 autocast where
-the CPU computes bf16 natively (AVX-512 BF16/AMX on x86: measured 2.9× faster than fp32 on such a Xeon) and
+the CPU computes bf16 natively (AVX-512 BW/VL/DQ or AMX on x86: measured 2.9× faster than fp32 on such a Xeon) and
 fp32 where it does not (an AVX2-only CPU emulates bf16 and runs slower than fp32); ``bf16`` selects autocast
 on either. The Q outputs and every loss stay in fp32.
 """
@@ -29,7 +29,7 @@ def resolve_device(device: str) -> torch.device:
 
 
 def cpu_has_native_bf16() -> bool:
-    """Whether oneDNN runs bf16 natively on this CPU (torch's own check: AVX-512 BF16/AMX, or Arm BF16)."""
+    """Whether oneDNN runs bf16 natively on this CPU (torch's own check: AVX-512 BW/VL/DQ or AMX, Arm BF16)."""
     check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
     return bool(check is not None and torch.backends.mkldnn.is_available() and check())
 
