@@ -7,7 +7,8 @@ An actor acts on one observation at a time with a single torch thread (the host 
 side), in the learner's precision setting (``learner.precision``; on a CPU with native bf16, bf16 autocast by
 default: ~2.7× faster than fp32 for the compact net on one thread of such a Xeon). Weights arrive as
 ``common.wire`` weights messages; ``apply`` checks the checksum (in ``decode_weights``) and the
-architecture hash before touching the networks, so a message from a learner configured differently is refused with ``ArchitectureMismatch`` instead of loading garbage.
+architecture hash before touching the networks, so a message from a learner configured differently is
+refused with ``ArchitectureMismatch`` instead of loading garbage.
 """
 
 from __future__ import annotations
