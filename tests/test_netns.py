@@ -334,7 +334,10 @@ def _check_capture(path: Path) -> None:
     roles = {k: v for k, v in to_router.items() if not k.startswith(f"{OPERATOR_IP}:")}
     assert len(roles) >= 4 and all(v.startswith("1603") for v in roles.values()), roles  # TLS handshake
     not_tls = [k for k, v in to_router.items() if not v.startswith("1603")]
-    assert len(not_tls) == 1, f"only the test's plain-TCP attempt is not TLS: {not_tls}"
+    # A refused plain-TCP open may be retried by Zenoh, so the probe can show as one or more connections.
+    assert not_tls and all(k.startswith(f"{OPERATOR_IP}:") for k in not_tls), (
+        f"only the test's plain-TCP probe (from {OPERATOR_IP}) may be without TLS: {not_tls}"
+    )
 
 
 def test_secure_training_across_hosts(tmp_path, expert_file, monkeypatch):
