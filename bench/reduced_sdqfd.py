@@ -9,8 +9,9 @@ learner pretrains on it for ``--pretrain-steps`` (``learner.pretrain.pretrain``,
 pretrain``) into a run folder's checkpoint, ``actor.evaluate.evaluate`` plays ``--episodes`` greedy
 episodes, then ``asrse3 train`` continues that run folder — the learner resumes past its pretraining, so
 self-play starts at once — for ``--minutes`` of wall time, and the final checkpoint is evaluated the same
-way. Writes bench/out/reduced_sdqfd_<action space>.json (rerunning skips the tasks already in it) and prints
-a table; ``--set env.action_space=6dof`` runs the 6-DOF version (ramp tasks: ``--tasks ramp-imh2``).
+way. Writes bench/out/reduced_sdqfd_<action space>.json (rerunning skips a task already measured with the
+same pretraining steps and expert size) and prints a table; ``--set env.action_space=6dof`` runs the 6-DOF
+version (ramp tasks: ``--tasks ramp-imh2``).
 """
 
 from __future__ import annotations
@@ -90,6 +91,7 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
         "task": task,
         "action_space": space,
         "pretrain_steps": args.pretrain_steps,
+        "transitions": args.transitions,
         "pretrain_s": pretrain_s,
         "pretrain_steps_per_s": summary["steps_per_s"],
         "after_pretrain": after_pretrain,
@@ -105,6 +107,12 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
     }
 
 
+def _same_recipe(row: dict, task: str, args: argparse.Namespace) -> bool:
+    """Whether ``row`` already measured ``task`` with this command's pretraining steps and expert size."""
+    done = (row["task"], row["pretrain_steps"], row.get("transitions", 2000))
+    return done == (task, args.pretrain_steps, args.transitions)
+
+
 def print_table(rows: list[dict]) -> None:
     """The rows as the Markdown table the README quotes."""
 
@@ -112,13 +120,13 @@ def print_table(rows: list[dict]) -> None:
         return f"{ev['success_rate']:.2f} ({ev['ci95'][0]:.2f}–{ev['ci95'][1]:.2f})"
 
     print(
-        "| task | pretraining (steps, min) | greedy after pretraining (95 % CI) | self-play (episodes, min, "
+        "| task | expert transitions | pretraining (steps, min) | greedy after pretraining (95 % CI) | self-play (episodes, min, "
         "learner step) | greedy after self-play (95 % CI) | samples/insert | wall (min) |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['task']} | {r['pretrain_steps']}, {r['pretrain_s'] / 60:.1f} | {rate(r['after_pretrain'])} | "
+            f"| {r['task']} | {r.get('transitions', 2000)} | {r['pretrain_steps']}, {r['pretrain_s'] / 60:.1f} | {rate(r['after_pretrain'])} | "
             f"{r['selfplay_episodes']}, {r['selfplay_s'] / 60:.1f}, {r['learner_step']} | "
             f"{rate(r['after_selfplay'])} | {r['samples_per_insert']:.2f} | {r['wall_s'] / 60:.1f} |"
         )
@@ -142,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     result_path = OUT / f"reduced_sdqfd_{space}.json"
     rows = json.loads(result_path.read_text())["rows"] if result_path.exists() else []
     for task in args.tasks:
-        if any(r["task"] == task for r in rows):
+        if any(_same_recipe(r, task, args) for r in rows):
             continue
         rows.append(run_task(task, args))
         write_json(result_path, {"args": vars(args), "rows": rows}, info)
