@@ -111,11 +111,36 @@ class Stop(threading.Event):
         self.request()
 
 
+_STOP_SIGNALS = {
+    signal.SIGTERM: (RunOutcome.STOPPED, "SIGTERM"),
+    signal.SIGINT: (RunOutcome.INTERRUPTED, "SIGINT"),
+}
+_signalled: list[Stop] = []  # the stop the signal watcher sets (the newest installed)
+
+
 def install_stop_signals(stop: Stop) -> Stop:
-    """SIGTERM → ``stop`` with ``STOPPED``, SIGINT → ``INTERRUPTED`` (main thread only); returns ``stop``."""
-    signal.signal(signal.SIGTERM, lambda *_: stop.request(RunOutcome.STOPPED, "SIGTERM"))
-    signal.signal(signal.SIGINT, lambda *_: stop.request(RunOutcome.INTERRUPTED, "SIGINT"))
+    """SIGTERM → ``stop`` with ``STOPPED``, SIGINT → ``INTERRUPTED`` (call from the main thread); returns ``stop``.
+
+    Python runs a signal's handler on the main thread only, between bytecodes, so a main thread blocked in a
+    native call (a Zenoh put waiting out congestion) would never see the stop, and the teardown deadline
+    would never start. The signal therefore also wakes a watcher thread (``signal.set_wakeup_fd``), which
+    sets the stop itself."""
+    for signum, (outcome, reason) in _STOP_SIGNALS.items():
+        signal.signal(signum, lambda *_, o=outcome, r=reason: stop.request(o, r))
+    if not _signalled:
+        read_fd, write_fd = os.pipe()
+        os.set_blocking(write_fd, False)
+        signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+        threading.Thread(target=_watch_signals, args=(read_fd,), name="stop-signals", daemon=True).start()
+    _signalled[:] = [stop]
     return stop
+
+
+def _watch_signals(read_fd: int) -> None:
+    while True:
+        for signum in os.read(read_fd, 64):
+            if signum in _STOP_SIGNALS:
+                _signalled[0].request(*_STOP_SIGNALS[signum])
 
 
 class ControlListener:

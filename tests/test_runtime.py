@@ -284,3 +284,47 @@ def test_a_role_whose_teardown_hangs_still_exits_with_its_stacks_on_stderr(how):
     assert time.monotonic() - start < 10
     assert "still running 1 s after the stop" in err
     assert "in close" in err and "Thread" in err  # faulthandler's dump names the blocked frame
+
+
+# A role whose main thread the signal cannot interrupt: SIGTERM is masked there, as good as a thread stuck
+# in a native call (a Zenoh put waiting out congestion) that Python's main-thread handler never gets to run.
+_DEAF_MAIN_THREAD = """
+import signal, sys, time
+from common import runtime
+runtime.TEARDOWN_SECONDS = 1.0
+
+class DeafRole:
+    def __init__(self, stop):
+        self.stop = stop
+    def run(self):
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+        print("running", flush=True)
+        time.sleep(120)
+        return {"outcome": "finished"}
+    def close(self):
+        pass
+
+sys.exit(runtime.run_role(DeafRole, False))
+"""
+
+
+def test_sigterm_stops_a_role_whose_main_thread_is_stuck():
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _DEAF_MAIN_THREAD],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout.readline().strip() == "running"
+        proc.send_signal(signal.SIGTERM)
+        start = time.monotonic()
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert time.monotonic() - start < 10
+    assert "still running 1 s after the stop (SIGTERM)" in err
+    assert "in run" in err  # the dump shows where the main thread was stuck
