@@ -147,8 +147,11 @@ def test_resume_after_a_killed_run_and_a_torn_file(reference: Path, tmp_path: Pa
 
 def test_ctrl_c_keeps_finished_episodes(tmp_path: Path) -> None:
     out = tmp_path / "2s.expert"
+    # Ctrl-C as in a terminal: a shell's background job inherits SIGINT ignored, and Python then never raises
+    # KeyboardInterrupt, so the child gets the default disposition back whoever started the tests.
     proc = subprocess.Popen(_cli("--transitions", "100000", "--workers", "2", "--out", str(out), "--json"),
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)  # fmt: skip
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline and not (out.exists() and len(scan_dataset(out).chunks) >= 2):
         time.sleep(0.05)
