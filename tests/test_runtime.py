@@ -262,26 +262,34 @@ sys.exit(runtime.run_role(HangsInClose, False))
 """
 
 
-@pytest.mark.parametrize("how", ["sigterm", "finish"])
-def test_a_role_whose_teardown_hangs_still_exits_with_its_stacks_on_stderr(how):
+def _run_role_script(script: str, *args: str, sigterm: bool) -> tuple[int, str, float]:
+    """Run a role ``script``; with ``sigterm``, signal it once it printed "running". (exit code, stderr,
+    seconds from the signal, or from the start, to its exit)."""
     proc = subprocess.Popen(
-        [sys.executable, "-c", _HANGING_ROLE, how],
+        [sys.executable, "-c", script, *args],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
     try:
-        if how == "sigterm":
+        start = time.monotonic()
+        if sigterm:
             assert proc.stdout.readline().strip() == "running"
             proc.send_signal(signal.SIGTERM)
-        start = time.monotonic()
+            start = time.monotonic()
         _, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0, err
-    assert time.monotonic() - start < 10
+    return proc.returncode, err, time.monotonic() - start
+
+
+@pytest.mark.parametrize("how", ["sigterm", "finish"])
+def test_a_role_whose_teardown_hangs_still_exits_with_its_stacks_on_stderr(how):
+    code, err, seconds = _run_role_script(_HANGING_ROLE, how, sigterm=how == "sigterm")
+    assert code == 0, err
+    assert seconds < 10
     assert "still running 1 s after the stop" in err
     assert "in close" in err and "Thread" in err  # faulthandler's dump names the blocked frame
 
@@ -309,22 +317,8 @@ sys.exit(runtime.run_role(DeafRole, False))
 
 
 def test_sigterm_stops_a_role_whose_main_thread_is_stuck():
-    proc = subprocess.Popen(
-        [sys.executable, "-c", _DEAF_MAIN_THREAD],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        assert proc.stdout.readline().strip() == "running"
-        proc.send_signal(signal.SIGTERM)
-        start = time.monotonic()
-        _, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, err
-    assert time.monotonic() - start < 10
+    code, err, seconds = _run_role_script(_DEAF_MAIN_THREAD, sigterm=True)
+    assert code == 0, err
+    assert seconds < 10
     assert "still running 1 s after the stop (SIGTERM)" in err
     assert "in run" in err  # the dump shows where the main thread was stuck
