@@ -121,12 +121,14 @@ _signalled: list[Stop] = []  # the stop the signal watcher sets (the newest inst
 def install_stop_signals(stop: Stop) -> Stop:
     """SIGTERM → ``stop`` with ``STOPPED``, SIGINT → ``INTERRUPTED`` (call from the main thread); returns ``stop``.
 
-    Python runs a signal's handler on the main thread only, between bytecodes, so a main thread blocked in a
-    native call (a Zenoh put waiting out congestion) would never see the stop, and the teardown deadline
-    would never start. The signal therefore also wakes a watcher thread (``signal.set_wakeup_fd``), which
-    sets the stop itself."""
-    for signum, (outcome, reason) in _STOP_SIGNALS.items():
-        signal.signal(signum, lambda *_, o=outcome, r=reason: stop.request(o, r))
+    The stop is set by a watcher thread that the signal wakes (``signal.set_wakeup_fd``), never by the
+    Python-level handler, which does nothing. Two reasons: a handler runs on the main thread between
+    bytecodes, so a main thread blocked in a native call would never run it; and a handler that sets an
+    ``Event`` takes the event's lock, so a second signal arriving while the first handler holds that lock
+    (Slurm's scancel and srun each deliver a SIGTERM) re-enters, waits on the lock forever, and freezes
+    every thread that touches the stop, the teardown deadline's included."""
+    for signum in _STOP_SIGNALS:
+        signal.signal(signum, _ignore_in_handler)
     if not _signalled:
         read_fd, write_fd = os.pipe()
         os.set_blocking(write_fd, False)
@@ -134,6 +136,18 @@ def install_stop_signals(stop: Stop) -> Stop:
         threading.Thread(target=_watch_signals, args=(read_fd,), name="stop-signals", daemon=True).start()
     _signalled[:] = [stop]
     return stop
+
+
+def ignore_stop_signals() -> None:
+    """Once a role's teardown is done: a late SIGTERM or SIGINT (a supervisor's duplicate) must not kill the
+    process while the interpreter exits, when Python has put the default handlers back."""
+    for signum in _STOP_SIGNALS:
+        signal.signal(signum, signal.SIG_IGN)
+
+
+def _ignore_in_handler(signum: int, frame: object) -> None:
+    """Installed so the C-level handler writes the signal to the wakeup fd (and the default action, ending
+    the process, is not taken); the watcher thread acts on it."""
 
 
 def _watch_signals(read_fd: int) -> None:
@@ -350,6 +364,7 @@ def run_role(make: Callable[[Stop], RoleService], as_json: bool) -> int:
         summary = service.run()
     finally:
         service.close()
+        ignore_stop_signals()
     outcome = RunOutcome(summary["outcome"])
     log.info(
         "outcome %s%s: %s",

@@ -76,13 +76,14 @@ def test_train_refuses_a_bad_run_before_starting_any_role(tmp_path, args, needle
     assert not run_dir.exists(), "a role was started (the run folder exists)"
 
 
-def test_an_endpoint_zenoh_refuses_is_one_line(port):
+def test_an_endpoint_zenoh_refuses_is_one_line(port, tmp_path):
     from common.config import TransportConfig
     from common.transport import open_session
 
     busy = open_session(TransportConfig(listen=[f"tcp/127.0.0.1:{port}"], shared_memory=False))
     try:
-        proc = run_cli("replay", "--set", f'transport.listen=["tcp/127.0.0.1:{port}"]', timeout=60)
+        listen = ["--set", f'transport.listen=["tcp/127.0.0.1:{port}"]']
+        proc = run_cli("replay", "--run-dir", str(tmp_path / "run"), *listen, timeout=60)
     finally:
         busy.close()
     _one_line_error(proc, "asrse3 replay: cannot open a zenoh peer session", str(port), "transport.listen")

@@ -262,9 +262,12 @@ sys.exit(runtime.run_role(HangsInClose, False))
 """
 
 
-def _run_role_script(script: str, *args: str, sigterm: bool) -> tuple[int, str, float]:
-    """Run a role ``script``; with ``sigterm``, signal it once it printed "running". (exit code, stderr,
-    seconds from the signal, or from the start, to its exit)."""
+def _run_role_script(
+    script: str, *args: str, sigterm: bool, burst_seconds: float = 0.0
+) -> tuple[int, str, float]:
+    """Run a role ``script``; with ``sigterm``, send it a SIGTERM once it printed "running", and keep sending
+    them for ``burst_seconds``. (exit code, stderr, seconds from the first signal, or from the start, to its
+    exit)."""
     proc = subprocess.Popen(
         [sys.executable, "-c", script, *args],
         cwd=ROOT,
@@ -276,8 +279,10 @@ def _run_role_script(script: str, *args: str, sigterm: bool) -> tuple[int, str, 
         start = time.monotonic()
         if sigterm:
             assert proc.stdout.readline().strip() == "running"
-            proc.send_signal(signal.SIGTERM)
             start = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            while time.monotonic() - start < burst_seconds and proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
@@ -322,3 +327,36 @@ def test_sigterm_stops_a_role_whose_main_thread_is_stuck():
     assert seconds < 10
     assert "still running 1 s after the stop (SIGTERM)" in err
     assert "in run" in err  # the dump shows where the main thread was stuck
+
+
+# A role that waits on its stop the way the actor's flow gate does, sent SIGTERMs for 1.5 s: a handler that
+# set the stop itself was re-entered by the next signal, inside the stop's own lock (the actor froze that way
+# under Slurm, where scancel and srun each deliver one) or deep enough for a RecursionError here.
+_WAITS_ON_ITS_STOP = """
+import sys, time
+from common import runtime
+
+class Waits:
+    def __init__(self, stop):
+        self.stop = stop
+    def run(self):
+        print("running", flush=True)
+        while not self.stop.is_set():
+            self.stop.wait(0.001)
+        end = time.monotonic() + 1.0  # a teardown that takes a while, checking its stop, as signals go on
+        while time.monotonic() < end:
+            self.stop.wait(0.001)
+        return {"outcome": "stopped"}
+    def close(self):
+        pass
+
+sys.exit(runtime.run_role(Waits, False))
+"""
+
+
+def test_a_burst_of_sigterms_stops_a_role_cleanly():
+    for _ in range(3):
+        code, err, seconds = _run_role_script(_WAITS_ON_ITS_STOP, sigterm=True, burst_seconds=1.5)
+        assert code == 0, err
+        assert seconds < 10 and "still running" not in err, err
+        assert "outcome stopped (SIGTERM)" in err
