@@ -41,7 +41,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "status": ("common.status:status_main", "print the live picture of a run"),
     "metrics": ("common.metrics:metrics_main", "record a run's stats as TensorBoard files and CSV"),
     "plot": ("common.plot:plot_main", "PNG plots of run folders (several overlay)"),
-    "experiment": ("common.experiment:experiment_main", "run one of the paper's experiments (deploy/experiments)"),
+    "experiment": ("common.experiment:experiment_main", "run one of the paper's experiments"),
 }
 
 # Each supervised role's check of the effective config, run by ``asrse3 train`` before it starts any role:

@@ -93,7 +93,7 @@ class ModelConfig:
 
 @dataclass
 class AgentConfig:
-    algorithm: str = "sdqfd"  # loss: sdqfd | dqfd | adet | dqn | bc (docs/method.md §3) | ddpg (learner/ddpg.py)
+    algorithm: str = "sdqfd"  # sdqfd | dqfd | adet | dqn | bc (docs/method.md §3) | ddpg (learner/ddpg.py)
     gamma: float = 0.9  # discount factor
     target: str = "nstep"  # "nstep": every level to r + γ max q_n(s'); "1step": the appendix's chain
     margin: float = 0.1  # l, the large-margin penalty of non-expert actions (SDQfD, DQfD)
@@ -330,7 +330,9 @@ def _validate(cfg: Config) -> None:
             raise ConfigError(f"config key '{key}': {value!r} is not one of {', '.join(allowed)}")
     if cfg.model.architecture == "fcn" and cfg.env.action_space != "xyt":
         raise ConfigError("config key 'model.architecture': fcn supports only env.action_space=xyt")
-    if cfg.agent.algorithm == "ddpg" and (cfg.env.action_space != "xyt" or cfg.model.architecture != "asrse3"):
+    if cfg.agent.algorithm == "ddpg" and (
+        cfg.env.action_space != "xyt" or cfg.model.architecture != "asrse3"
+    ):
         raise ConfigError(
             "config key 'agent.algorithm': ddpg is the x-y-θ baseline with its own networks; it needs "
             f"env.action_space=xyt and model.architecture=asrse3 (got {cfg.env.action_space}, "

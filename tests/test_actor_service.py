@@ -64,7 +64,7 @@ class Harness:
         self.tmp = tmp
         data = {
             **TINY,
-            "run": {"name": self.run, "seed": 1},
+            "run": {"name": self.run, "seed": 1, "out_dir": str(tmp / "runs")},
             "transport": {"connect": [f"tcp/127.0.0.1:{self.port}"], "shared_memory": False},
             # actor mechanics only: no replay-side flow control here (tests/test_flow_control.py covers it)
             "replay": {"storage_dir": str(tmp / "replay"), "min_size": 1, "limit_actors": False},

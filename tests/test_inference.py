@@ -562,7 +562,8 @@ def test_train_with_remote_actors_survives_a_killed_inference_server(tmp_path, e
     full = json.loads(RunDir(run_dir).summary.read_text())
     versions = [c["policy_version"] for c in full["curve"]]
     assert max(versions) > min(versions) >= 0, "episodes never used newer weights"
-    server = json.loads(RunDir(run_dir).inference_summary("0").read_text())  # the restarted server, at the end
+    # the restarted server, at the end
+    server = json.loads(RunDir(run_dir).inference_summary("0").read_text())
     assert server["requests"] > 0 and server["policy_version"] > before
     actors = [json.loads(p.read_text()) for p in sorted(RunDir(run_dir).root.rglob("actor-*.json"))]
     assert actors and all(a["bad_weights"] == 0 and a["episodes"] > 0 for a in actors)

@@ -297,7 +297,11 @@ def _start_roles(hosts: Hosts, tmp_path: Path, secrets: Path, expert: Path, proc
     procs.append(hosts.popen("router", router, tmp_path / "router.log"))
     operator = _wait_for_router(secrets, procs[-1])
     procs.append(
-        hosts.popen("learn", role("replay", "replay", "--expert", str(expert)), tmp_path / "replay.log")
+        hosts.popen(
+            "learn",
+            role("replay", "replay", "--expert", str(expert), "--run-dir", str(tmp_path / "runs" / RUN)),
+            tmp_path / "replay.log",
+        )
     )
     learner = role("learner", "learner", "--run-dir", str(tmp_path / "runs" / RUN))
     procs.append(hosts.popen("learn", learner, tmp_path / "learner.log"))

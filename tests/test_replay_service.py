@@ -90,7 +90,7 @@ class Replay:
         endpoint = f"tcp/127.0.0.1:{self.port}"
         transport = {"mode": "client", "connect": [endpoint]} if router_port else {"listen": [endpoint]}
         cfg = {
-            "run": {"name": self.run},
+            "run": {"name": self.run, "out_dir": str(tmp / "runs")},
             "transport": transport,
             "replay": {"storage_dir": str(self.storage), "min_size": 1, "selfplay_capacity": 1000},
         }

@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, cli_command, free_port
 
+from common.episodes import read_episodes
 from common.rundir import RunDir
 
 pytestmark = pytest.mark.slow
@@ -257,4 +258,6 @@ def _check_the_run_after_the_job(run: RunDir, folder: Path, steps: tuple[str, st
     early = first["latest"]["learner/0"]["version"] if early is None else early
     assert max(s["policy_version"] for s in summaries) > early, "actors never received newer weights"
     assert run.checkpoint.is_file()
+    episodes = read_episodes(run.episodes)  # the replay's records, in the run folder (not the job's cwd)
+    assert len(episodes["episode"]) > 0 and set(episodes["actor"].astype(str)) == {"0", "1"}, episodes
     assert not _left_running(run.root), "roles left running after the job"

@@ -30,7 +30,7 @@ case $role in
       args=(--listen "${ASRSE3_ROUTER_ENDPOINT:?set by asrse3.sbatch}")
     fi
     ;;
-  replay) args=(--config "$config") ;;
+  replay) args=(--config "$config" --run-dir "$run") ;; # its episode records go to <run>/episodes.csv
   learner) args=(--config "$config" --run-dir "$run") ;;
   inference)
     id=${SLURM_PROCID:?inference servers run as srun tasks}

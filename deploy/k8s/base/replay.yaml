@@ -37,7 +37,8 @@ spec:
         - name: replay
           image: asrse3
           command: ["asrse3", "replay"]
-          args: ["--config", "/etc/asrse3/config/config.yaml"]
+          # the episode records (episodes.csv) live on the replay's volume, beside its log
+          args: ["--config", "/etc/asrse3/config/config.yaml", "--run-dir", "/var/lib/asrse3/replay/run"]
           resources:
             requests: {cpu: "1", memory: 4Gi}
           securityContext: *restricted
