@@ -1,7 +1,8 @@
 """End to end on this host: `asrse3 train` with 1 and 2 actors for a fixed wall time each.
 
 Reports, per actor count: env steps/s summed over the actors, episodes/s, learner steps/s, samples/s,
-weight versions reached, policy lag and the success rate; writes the success-over-wall-time curve of the
+weight versions reached, policy lag, the success rate, when self-play began (after pretraining), the
+replay's samples per insert and how long the actors were held and the learner waited; writes the success-over-wall-time curve of the
 largest run as a PNG and a table (one row per minute), and everything as JSON in bench/out/.
 
     python bench/end_to_end.py --minutes 5 --actors 1 2 [--config deploy/configs/default.yaml]
@@ -58,7 +59,7 @@ def run(config: str, expert: Path, actors: int, minutes: float, extra: list[str]
     summary = json.loads(RunDir(run_dir).summary.read_text())
     finals = [json.loads(p.read_text()) for p in sorted(RunDir(run_dir).actors.glob("actor-*.json"))]
     steps = sum(f.get("steps", 0) for f in finals)
-    learner = summary["learner"]
+    learner, replay = summary["learner"], summary["replay"]
     return {
         "actors": actors,
         "seconds": summary["seconds"],
@@ -72,6 +73,12 @@ def run(config: str, expert: Path, actors: int, minutes: float, extra: list[str]
         "learner_samples_per_s": learner.get("samples_per_s", 0.0),
         "weight_version": learner.get("version", 0),
         "policy_lag": learner.get("policy_lag", 0.0),
+        # the curve's clock starts at the first self-play episode, and the run ends just after its last
+        "selfplay_from_s": summary["seconds"] - summary["curve"][-1]["wall_s"] if summary["curve"] else None,
+        "samples_per_insert": replay.get("samples_per_insert", 0.0),
+        "spi_band": replay.get("spi_band"),
+        "actor_hold_s": replay.get("actor_hold_s", 0.0),
+        "learner_wait_s": replay.get("learner_wait_s", 0.0),
         "success_rate": summary["success_rate"],
         "success_rate_last_100": summary["success_rate_last_100"],
         "curve": summary["curve"],
@@ -120,11 +127,14 @@ def main() -> None:
     extra = [x for kv in args.set for x in ("--set", kv)]
     results = [run(args.config, expert, n, args.minutes, extra) for n in args.actors]
     print(f"{'actors':>6} {'env steps/s':>11} {'episodes/s':>10} {'learner steps/s':>15} {'samples/s':>9} "
-          f"{'version':>7} {'lag':>5} {'success':>7} {'last100':>7}")  # fmt: skip
+          f"{'version':>7} {'lag':>5} {'success':>7} {'last100':>7} {'selfplay@s':>10} {'spi':>5} {'held s':>6} "
+          f"{'waited s':>8}")  # fmt: skip
     for r in results:
         print(f"{r['actors']:>6} {r['env_steps_per_s']:>11.2f} {r['episodes_per_s']:>10.2f} "
               f"{r['learner_steps_per_s']:>15.3f} {r['learner_samples_per_s']:>9.1f} {r['weight_version']:>7} "
-              f"{r['policy_lag']:>5.1f} {r['success_rate']:>7.3f} {r['success_rate_last_100']:>7.3f}")  # fmt: skip
+              f"{r['policy_lag']:>5.1f} {r['success_rate']:>7.3f} {r['success_rate_last_100']:>7.3f} "
+              f"{r['selfplay_from_s'] or 0:>10.0f} {r['samples_per_insert']:>5.2f} {r['actor_hold_s']:>6.0f} "
+              f"{r['learner_wait_s']:>8.0f}")  # fmt: skip
     rows = plot(results[-1], OUT / "end_to_end_curve.png")
     print("\nsuccess over wall time (largest run)\n  minute  episodes  success(moving avg)")
     for minute, eps, rate in rows:
