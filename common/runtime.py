@@ -127,14 +127,14 @@ def install_stop_signals(stop: Stop) -> Stop:
     ``Event`` takes the event's lock, so a second signal arriving while the first handler holds that lock
     (Slurm's scancel and srun each deliver a SIGTERM) re-enters, waits on the lock forever, and freezes
     every thread that touches the stop, the teardown deadline's included."""
-    for signum in _STOP_SIGNALS:
-        signal.signal(signum, _ignore_in_handler)
     if not _signalled:
         read_fd, write_fd = os.pipe()
         os.set_blocking(write_fd, False)
         signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
         threading.Thread(target=_watch_signals, args=(read_fd,), name="stop-signals", daemon=True).start()
     _signalled[:] = [stop]
+    for signum in _STOP_SIGNALS:  # last: a signal from here on reaches the watcher and ``stop``
+        signal.signal(signum, _ignore_in_handler)
     return stop
 
 
