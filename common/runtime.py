@@ -33,6 +33,9 @@ returns its summary dict with an ``outcome``; its CLI is a few lines::
   stall, ``common.transport.close_within``), and ``run_role`` ends the process ``TEARDOWN_SECONDS`` after a
   stop (or the start of the teardown) whatever still blocks, after writing every thread's stack to stderr.
   What a role must keep is durable before it acknowledges or reports it, so leaving early loses nothing.
+- SIGUSR1 writes every thread's stack to stderr (the role's log) and the role goes on: what a role that
+  seems stuck is doing, without a debugger. faulthandler writes it from C, so it works even when no Python
+  thread can run.
 """
 
 from __future__ import annotations
@@ -120,6 +123,7 @@ _signalled: list[Stop] = []  # the stop the signal watcher sets (the newest inst
 
 def install_stop_signals(stop: Stop) -> Stop:
     """SIGTERM → ``stop`` with ``STOPPED``, SIGINT → ``INTERRUPTED`` (call from the main thread); returns ``stop``.
+    SIGUSR1 writes every thread's stack to stderr and changes nothing else.
 
     The stop is set by a watcher thread that the signal wakes (``signal.set_wakeup_fd``), never by the
     Python-level handler, which does nothing. Two reasons: a handler runs on the main thread between
@@ -135,6 +139,7 @@ def install_stop_signals(stop: Stop) -> Stop:
     _signalled[:] = [stop]
     for signum in _STOP_SIGNALS:  # last: a signal from here on reaches the watcher and ``stop``
         signal.signal(signum, _ignore_in_handler)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1 PID: all stacks to stderr
     return stop
 
 

@@ -43,7 +43,7 @@ from common.keys import Keys
 from common.metrics import finish, open_recorder
 from common.progress import Progress
 from common.rundir import RunDir
-from common.runtime import RunOutcome, Stop, install_stop_signals
+from common.runtime import TEARDOWN_SECONDS, RunOutcome, Stop, install_stop_signals
 from common.statkeys import ActorStat, LearnerStat, learner_phase
 from common.transport import free_port
 from common.webviewer import VIEWER_MODES, Viewer, prepare_viz
@@ -421,9 +421,10 @@ class Supervisor:
                 viewer.close()
         return self._summarise(time.monotonic() - t0)
 
-    def _shutdown(self, grace: float = 30.0) -> None:
+    def _shutdown(self, grace: float = TEARDOWN_SECONDS + 15.0) -> None:
         """Actors first (they flush their outboxes), then inference servers, the learner (final checkpoint) and
-        the replay."""
+        the replay. ``grace`` outlasts a role's own teardown deadline, so a stuck role writes its stacks to its
+        log and exits before it is killed."""
         for group in (self.actors, self.inference, [self.learner], [self.replay]):
             for role in group:
                 role.signal(signal.SIGTERM)

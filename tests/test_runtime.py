@@ -360,3 +360,26 @@ def test_a_burst_of_sigterms_stops_a_role_cleanly():
         assert code == 0, err
         assert seconds < 10 and "still running" not in err, err
         assert "outcome stopped (SIGTERM)" in err
+
+
+def test_sigusr1_writes_the_stacks_and_the_role_goes_on():
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _WAITS_ON_ITS_STOP],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout.readline().strip() == "running"
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(1.0)
+        assert proc.poll() is None, "SIGUSR1 ended the role"
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    dump = err[: err.index("outcome stopped")]
+    assert "most recent call first" in dump and "in run" in dump  # the main thread, in the role's run()

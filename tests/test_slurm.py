@@ -211,7 +211,10 @@ def test_batch_script_trains_survives_a_cancelled_actor_step_and_stops(slurm, tm
         want = {"replay/0", "learner/0", "actor/0", "actor/1"}
         _wait("config.yaml", RunDir(run_dir).config.is_file, 60, tmp_path, 0.5)
         first = _wait("all roles alive with their stats", lambda: _alive(run_dir, want), 90, tmp_path)
-        cancelled = _steps(slurm, job)["actors"]
+        steps = _steps(slurm, job)
+        # a stack dump on demand (docs/cluster.md): the learner writes it to its log and goes on
+        subprocess.run(["scancel", "--signal=USR1", steps["learner"]], env=slurm, check=True)
+        cancelled = steps["actors"]
         subprocess.run(["scancel", cancelled], env=slurm, check=True)
         restarted = _wait(
             "a new actors step",
@@ -246,6 +249,7 @@ def _check_the_run_after_the_job(run: RunDir, folder: Path, steps: tuple[str, st
     for role in ("router", "replay", "learner", "actor-0", "actor-1"):
         last = run.log(role).read_text().splitlines()[-1]
         assert f"{role} exited with 0" in last, f"{role}: {last}\n{_tails(folder)}"
+    assert "most recent call first" in run.log("learner").read_text(), "the learner's SIGUSR1 stack dump"
     summaries = [json.loads(p.read_text()) for p in run.actors.glob("actor-*.json")]
     assert sorted(s["actor"] for s in summaries) == ["0", "1"], "summaries of the restarted step's actors"
     assert all(s["episodes"] > 0 and s["flushed"] for s in summaries), summaries

@@ -55,6 +55,7 @@ on_stop() { # forward the first SIGTERM only: a second one would kill the role w
   [ -n "$child" ] && kill -TERM "$child" 2>/dev/null
 }
 trap on_stop TERM INT
+trap : USR1 # scancel --signal=USR1 reaches the role itself (a stack dump); this wrapper must not die of it
 restarts=0
 while :; do
   cmd=("$ASRSE3_HOME/.venv/bin/asrse3" "$role" "${args[@]}")
