@@ -129,8 +129,8 @@ def install_stop_signals(stop: Stop) -> Stop:
     Python-level handler, which does nothing. Two reasons: a handler runs on the main thread between
     bytecodes, so a main thread blocked in a native call would never run it; and a handler that sets an
     ``Event`` takes the event's lock, so a second signal arriving while the first handler holds that lock
-    (Slurm's scancel and srun each deliver a SIGTERM) re-enters, waits on the lock forever, and freezes
-    every thread that touches the stop, the teardown deadline's included."""
+    (under Slurm a role gets the step's SIGTERM and the one its role.sh forwards) re-enters, waits on the
+    lock forever, and freezes every thread that touches the stop, the teardown deadline's included."""
     if not _signalled:
         read_fd, write_fd = os.pipe()
         os.set_blocking(write_fd, False)

@@ -331,7 +331,8 @@ def test_sigterm_stops_a_role_whose_main_thread_is_stuck():
 
 # A role that waits on its stop the way the actor's flow gate does, sent SIGTERMs for 1.5 s: a handler that
 # set the stop itself was re-entered by the next signal, inside the stop's own lock (the actor froze that way
-# under Slurm, where scancel and srun each deliver one) or deep enough for a RecursionError here.
+# under Slurm, where it gets the step's SIGTERM and the one role.sh forwards) or deep enough for a
+# RecursionError here.
 _WAITS_ON_ITS_STOP = """
 import sys, time
 from common import runtime
