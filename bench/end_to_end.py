@@ -2,8 +2,9 @@
 
 Reports, per actor count: env steps/s summed over the actors, episodes/s, learner steps/s, samples/s,
 weight versions reached, policy lag, the success rate, when self-play began (after pretraining), the
-replay's samples per insert and how long the actors were held and the learner waited; writes the success-over-wall-time curve of the
-largest run as a PNG and a table (one row per minute), and everything as JSON in bench/out/.
+replay's samples per insert, and how long the actors were held and the learner waited. Writes the
+success-over-wall-time curve of the largest run as a PNG and a table (one row per minute), and everything
+as JSON in bench/out/.
 
     python bench/end_to_end.py --minutes 5 --actors 1 2 [--config deploy/configs/default.yaml]
 """

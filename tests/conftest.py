@@ -169,8 +169,8 @@ def runs_folder_untouched():
     """The suite writes only into temp folders: a test whose role falls back to the default run folder
     (``runs/<run.name>`` under the repository) would mix its files into a user's runs."""
     runs = ROOT / "runs"
-    before = {p for p in runs.rglob("*")} if runs.is_dir() else set()
+    before = set(runs.rglob("*")) if runs.is_dir() else set()
     yield
-    after = {p for p in runs.rglob("*")} if runs.is_dir() else set()
+    after = set(runs.rglob("*")) if runs.is_dir() else set()
     new = sorted(str(p.relative_to(ROOT)) for p in after - before)
     assert not new, f"tests wrote into the repository's run folder: {new[:10]}"

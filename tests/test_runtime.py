@@ -19,6 +19,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -263,11 +264,10 @@ sys.exit(runtime.run_role(HangsInClose, False))
 
 
 def _run_role_script(
-    script: str, *args: str, sigterm: bool, burst_seconds: float = 0.0
+    script: str, *args: str, signal_it: Callable[[subprocess.Popen], None] | None = None
 ) -> tuple[int, str, float]:
-    """Run a role ``script``; with ``sigterm``, send it a SIGTERM once it printed "running", and keep sending
-    them for ``burst_seconds``. (exit code, stderr, seconds from the first signal, or from the start, to its
-    exit)."""
+    """Run a role ``script``; with ``signal_it``, call it on the process once the role printed "running".
+    (exit code, stderr, seconds from that call, or from the start, to its exit)."""
     proc = subprocess.Popen(
         [sys.executable, "-c", script, *args],
         cwd=ROOT,
@@ -277,12 +277,10 @@ def _run_role_script(
     )
     try:
         start = time.monotonic()
-        if sigterm:
+        if signal_it is not None:
             assert proc.stdout.readline().strip() == "running"
             start = time.monotonic()
-            proc.send_signal(signal.SIGTERM)
-            while time.monotonic() - start < burst_seconds and proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
+            signal_it(proc)
         _, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
@@ -290,17 +288,27 @@ def _run_role_script(
     return proc.returncode, err, time.monotonic() - start
 
 
+def _sigterm(proc: subprocess.Popen, for_seconds: float = 0.0) -> None:
+    """One SIGTERM, then more as fast as they go for ``for_seconds`` (or until the process ended)."""
+    start = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    while time.monotonic() - start < for_seconds and proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+
+
 @pytest.mark.parametrize("how", ["sigterm", "finish"])
 def test_a_role_whose_teardown_hangs_still_exits_with_its_stacks_on_stderr(how):
-    code, err, seconds = _run_role_script(_HANGING_ROLE, how, sigterm=how == "sigterm")
+    code, err, seconds = _run_role_script(
+        _HANGING_ROLE, how, signal_it=_sigterm if how == "sigterm" else None
+    )
     assert code == 0, err
     assert seconds < 10
     assert "still running 1 s after the stop" in err
     assert "in close" in err and "Thread" in err  # faulthandler's dump names the blocked frame
 
 
-# A role whose main thread the signal cannot interrupt: SIGTERM is masked there, as good as a thread stuck
-# in a native call (a Zenoh put waiting out congestion) that Python's main-thread handler never gets to run.
+# A role whose main thread the signal cannot interrupt: SIGTERM is masked there, as deaf as a main thread
+# stuck in a native call, where Python's main-thread handler never gets to run.
 _DEAF_MAIN_THREAD = """
 import signal, sys, time
 from common import runtime
@@ -322,7 +330,7 @@ sys.exit(runtime.run_role(DeafRole, False))
 
 
 def test_sigterm_stops_a_role_whose_main_thread_is_stuck():
-    code, err, seconds = _run_role_script(_DEAF_MAIN_THREAD, sigterm=True)
+    code, err, seconds = _run_role_script(_DEAF_MAIN_THREAD, signal_it=_sigterm)
     assert code == 0, err
     assert seconds < 10
     assert "still running 1 s after the stop (SIGTERM)" in err
@@ -357,30 +365,20 @@ sys.exit(runtime.run_role(Waits, False))
 
 def test_a_burst_of_sigterms_stops_a_role_cleanly():
     for _ in range(3):
-        code, err, seconds = _run_role_script(_WAITS_ON_ITS_STOP, sigterm=True, burst_seconds=1.5)
+        code, err, seconds = _run_role_script(_WAITS_ON_ITS_STOP, signal_it=lambda p: _sigterm(p, 1.5))
         assert code == 0, err
         assert seconds < 10 and "still running" not in err, err
         assert "outcome stopped (SIGTERM)" in err
 
 
 def test_sigusr1_writes_the_stacks_and_the_role_goes_on():
-    proc = subprocess.Popen(
-        [sys.executable, "-c", _WAITS_ON_ITS_STOP],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        assert proc.stdout.readline().strip() == "running"
+    def dump_then_stop(proc: subprocess.Popen) -> None:
         proc.send_signal(signal.SIGUSR1)
         time.sleep(1.0)
         assert proc.poll() is None, "SIGUSR1 ended the role"
         proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, err
+
+    code, err, _ = _run_role_script(_WAITS_ON_ITS_STOP, signal_it=dump_then_stop)
+    assert code == 0, err
     dump = err[: err.index("outcome stopped")]
     assert "most recent call first" in dump and "in run" in dump  # the main thread, in the role's run()

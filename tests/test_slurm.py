@@ -249,7 +249,8 @@ def _check_the_run_after_the_job(run: RunDir, folder: Path, steps: tuple[str, st
     for role in ("router", "replay", "learner", "actor-0", "actor-1"):
         last = run.log(role).read_text().splitlines()[-1]
         assert f"{role} exited with 0" in last, f"{role}: {last}\n{_tails(folder)}"
-    assert "most recent call first" in run.log("learner").read_text(), "the learner's SIGUSR1 stack dump"
+    learner_log = run.log("learner").read_text()  # the SIGUSR1 dump, not the teardown deadline's
+    assert "most recent call first" in learner_log and "still running" not in learner_log, _tails(folder)
     summaries = [json.loads(p.read_text()) for p in run.actors.glob("actor-*.json")]
     assert sorted(s["actor"] for s in summaries) == ["0", "1"], "summaries of the restarted step's actors"
     assert all(s["episodes"] > 0 and s["flushed"] for s in summaries), summaries
