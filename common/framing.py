@@ -4,7 +4,7 @@ Two building blocks, all integers little-endian:
 
 - ``Preamble``: ``magic (8 bytes) · u32 format version · u32 header length · u32 crc32(header) · header``
   at the start of a file (the dataset and the checkpoint); the header is a msgpack map.
-- ``RecordFormat``: ``magic (4 bytes) · [u8 type] · u32 payload length · u32 crc32(payload) · payload``,
+- ``RecordFormat``: ``magic (4 bytes) · [u8 type] · u32 payload length · u32 crc32([type ·] payload) · payload``,
   appended one after another (dataset chunks have no type byte; segment-log frames do).
 
 ``scan_records`` walks a buffer of records and yields each one as a ``Record`` or, where a record does not
@@ -148,10 +148,16 @@ class RecordFormat:
     def head(self) -> struct.Struct:
         return struct.Struct("<4sBII" if self.typed else "<4sII")
 
+    def checksum(self, payload: bytes, kind: int) -> int:
+        """crc32 of the type byte and the payload (typed formats), so a flipped type fails it too."""
+        return zlib.crc32(payload, zlib.crc32(bytes([kind]))) if self.typed else zlib.crc32(payload)
+
     def pack(self, payload: bytes, kind: int = 0) -> bytes:
         """Head plus ``payload``."""
         fields = (kind,) if self.typed else ()
-        return self.head.pack(self.magic, *fields, len(payload), zlib.crc32(payload)) + bytes(payload)
+        return self.head.pack(self.magic, *fields, len(payload), self.checksum(payload, kind)) + bytes(
+            payload
+        )
 
     def parse(self, buf: memoryview, offset: int) -> Record | str:
         """The record at ``offset`` of ``buf``, or a description of why there is none."""
@@ -168,7 +174,8 @@ class RecordFormat:
         if len(buf) - start < length:
             return f"truncated record ({len(buf) - start} of {length} payload bytes)"
         payload = bytes(buf[start : start + length])
-        if zlib.crc32(payload) != crc:
+        # typed records written before the type byte was checksummed carry crc32(payload): still read
+        if crc != self.checksum(payload, kind) and not (self.typed and crc == zlib.crc32(payload)):
             return "checksum mismatch"
         return Record(offset, start + length, kind, payload)
 

@@ -2,7 +2,7 @@
 
 A log is a folder of ``seg-<n>.log`` files. Each file is a sequence of frames (``common.framing``)::
 
-    frame = b"SEGF" · u8 type · u32 payload length · u32 crc32(payload) · payload      (little-endian)
+    frame = b"SEGF" · u8 type · u32 payload length · u32 crc32(type · payload) · payload      (little-endian)
 
 Type 0 is a header (a msgpack map: the delivery state when the segment was started, so older segments can
 be deleted without losing duplicate detection); type 1 is a record (a wire message, zstd level 1

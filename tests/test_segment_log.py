@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import re
 import tempfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from replay.segment_log import SegmentLog
+from common.framing import Record
+from replay.segment_log import FRAMES, RECORD, SegmentLog
 
 
 def noise(i: int, n: int) -> bytes:
@@ -175,3 +177,25 @@ def test_fuzz_damage_costs_only_the_damaged_records(flips):
         got = records(SegmentLog(tmp))
     assert set(got) <= set(data)
     assert [d for i, d in enumerate(data) if i not in hit] == [d for d in got if data.index(d) not in hit]
+
+
+def test_a_flipped_frame_type_fails_the_checksum(tmp_path):
+    """Hypothesis found it: flipping the header frame's type byte (0 → 1) made the header pass as a record,
+    because the checksum covered only the payload. It covers the type byte too now."""
+    data = [noise(i, 40) for i in range(3)]
+    path = _log_of(tmp_path, data).segments()[0]
+    raw = bytearray(path.read_bytes())
+    raw[4] ^= 1  # the first frame's type byte
+    path.write_bytes(bytes(raw))
+    log = SegmentLog(tmp_path)
+    got = records(log)
+    assert got == data and len(log.damage) == 1, (got, log.damage)
+
+
+def test_frames_written_before_the_type_was_checksummed_still_read(tmp_path):
+    """A typed frame carrying the old crc32(payload) is accepted (logs written by earlier builds)."""
+    payload = b"an old record"
+    old = FRAMES.head.pack(FRAMES.magic, RECORD, len(payload), zlib.crc32(payload)) + payload
+    found = FRAMES.parse(memoryview(old), 0)
+    assert isinstance(found, Record) and found.payload == payload and found.kind == RECORD
+    assert FRAMES.parse(memoryview(FRAMES.pack(payload, RECORD)), 0).payload == payload
