@@ -16,6 +16,7 @@ if TYPE_CHECKING:
     from common.config import EnvConfig
 
 ACTION_SPACES = ("xyt", "6dof")
+MAX_THETA_BINS = 360  # 0.5°: finer than any pose the gripper can tell apart
 FIELDS = {"xyt": ("px", "py", "theta"), "6dof": ("px", "py", "theta", "z", "phi", "psi")}
 
 
@@ -40,10 +41,13 @@ class ActionGrid:
     x_min: float = 0.35
     y_min: float = -0.15
     workspace: float = 0.3
+    theta_bins: int = 8
 
     def __post_init__(self) -> None:
         if self.action_space not in ACTION_SPACES:
             raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {self.action_space!r}")
+        if not 2 <= self.theta_bins <= MAX_THETA_BINS:
+            raise ValueError(f"theta_bins must lie in [2, {MAX_THETA_BINS}], got {self.theta_bins}")
 
     @property
     def resolution(self) -> float:
@@ -51,7 +55,8 @@ class ActionGrid:
 
     @property
     def thetas(self) -> np.ndarray:
-        return np.linspace(0.0, 7.0 * np.pi / 8.0, 8)
+        """θ of each bin: k·π/n for k < n (θ and θ + π are the same parallel-jaw pose)."""
+        return np.arange(self.theta_bins) * (np.pi / self.theta_bins)
 
     @property
     def zs(self) -> np.ndarray:
@@ -72,7 +77,7 @@ class ActionGrid:
     @property
     def sizes(self) -> tuple[int, ...]:
         """Number of values of each action field, in the order of ``fields``."""
-        base = (self.size, self.size, 8)
+        base = (self.size, self.size, self.theta_bins)
         return base if self.action_space == "xyt" else base + (16, 7, 7)
 
     @property
@@ -95,8 +100,8 @@ class ActionGrid:
     # -- angles and heights -------------------------------------------------------------------------
     def snap_theta(self, theta: np.ndarray | float) -> np.ndarray:
         """Nearest θ bin, circular with period π (θ and θ+π are the same parallel-jaw grasp)."""
-        step = np.pi / 8.0
-        return (np.round(np.mod(np.asarray(theta), np.pi) / step).astype(np.int64)) % 8
+        step = np.pi / self.theta_bins
+        return (np.round(np.mod(np.asarray(theta), np.pi) / step).astype(np.int64)) % self.theta_bins
 
     @staticmethod
     def _nearest(values: np.ndarray, v: np.ndarray | float) -> np.ndarray:
@@ -170,4 +175,5 @@ def grid_from_config(env_cfg: EnvConfig) -> ActionGrid:
         x_min=env_cfg.workspace_x[0],
         y_min=env_cfg.workspace_y[0],
         workspace=env_cfg.workspace_x[1] - env_cfg.workspace_x[0],
+        theta_bins=env_cfg.theta_bins,
     )

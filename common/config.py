@@ -16,6 +16,7 @@ from typing import Any
 
 import yaml
 
+from common.actions import MAX_THETA_BINS
 from common.errors import Asrse3Error
 
 
@@ -39,6 +40,7 @@ class EnvConfig:
     workspace_y: tuple[float, float] = (-0.15, 0.15)  # m, workspace extent in y
     workspace_z: tuple[float, float] = (0.0, 0.3)  # m, heights the heightmap is clipped to
     heightmap_size: int = 90  # heightmap pixels per side (0.3 m / 90 = 3.3 mm a pixel)
+    theta_bins: int = 8  # θ values of the action grid over [0, π): 8 (22.5°) as in the paper; DDPG: 180 (1°)
     time_step: float = 1.0 / 240.0  # s, pybullet simulation step
     gravity: float = -9.81  # m/s², along z
     solver_iterations: int = 50  # pybullet constraint solver iterations per step
@@ -330,6 +332,14 @@ def _validate(cfg: Config) -> None:
             raise ConfigError(f"config key '{key}': {value!r} is not one of {', '.join(allowed)}")
     if cfg.model.architecture == "fcn" and cfg.env.action_space != "xyt":
         raise ConfigError("config key 'model.architecture': fcn supports only env.action_space=xyt")
+    if not 2 <= cfg.env.theta_bins <= MAX_THETA_BINS:
+        raise ConfigError(
+            f"config key 'env.theta_bins' must lie in [2, {MAX_THETA_BINS}], got {cfg.env.theta_bins}"
+        )
+    if cfg.model.architecture == "fcn" and cfg.env.theta_bins != 8:
+        raise ConfigError(
+            "config key 'env.theta_bins': fcn rotates the heightmap to the paper's 8 θ values; set 8"
+        )
     if cfg.agent.algorithm == "ddpg" and (
         cfg.env.action_space != "xyt" or cfg.model.architecture != "asrse3"
     ):

@@ -8,9 +8,10 @@ paper's ResNet-34 (3, 4, 6, 3 basic blocks, 64…512 channels), ``compact`` one 
 runs); ``model.width`` scales every channel count. Like the project's other nets: no batch norm.
 
 Acting (``DDPGPolicy``, what an actor imports) scales the action to the workspace: x, y to the pixel grid,
-θ to [0, 7π/8]. The env and the wire take grid indices, so the executed and stored action is the nearest
-pixel and the nearest of the 8 θ bins (x, y lose nothing below the 3.3 mm pixel the paper names as the
-accuracy bound; θ is quantised to 22.5°, a deviation from the paper's continuous θ). Exploration: Gaussian
+θ to the grid's range [0, π − π/n]. The env and the wire take grid indices, so the executed and stored
+action is the nearest pixel and the nearest θ bin. The DDPG preset's grid has 180 θ bins (1°), so neither
+loses anything the gripper could use: the pixel is the paper's 3.3 mm accuracy bound, and 1° moves a block's
+corner by a tenth of one. With the paper's 8 bins θ would be quantised to 22.5°. Exploration: Gaussian
 noise of σ = ``agent.ddpg_noise`` on the tanh outputs, and ε-random actions as for DQN. With
 ``agent.action_mask: objects`` the pixel snaps to the nearest allowed one (common/masks.py).
 
@@ -190,7 +191,7 @@ def to_unit(action: torch.Tensor, grid: ActionGrid) -> torch.Tensor:
     """Grid indices (B, 3) → the continuous action in [−1, 1]³: pixel centres and θ bins."""
     a = action.float()
     xy = (a[:, :2] + 0.5) / grid.size * 2.0 - 1.0
-    theta = a[:, 2:3] / 7.0 * 2.0 - 1.0
+    theta = a[:, 2:3] / (grid.theta_bins - 1) * 2.0 - 1.0
     return torch.cat([xy, theta], dim=1)
 
 
@@ -198,7 +199,8 @@ def to_grid(unit: np.ndarray, grid: ActionGrid) -> np.ndarray:
     """Continuous actions (B, 3) in [−1, 1] scaled to the workspace → the nearest pixel and θ bin (int64)."""
     u = np.clip(unit, -1.0, 1.0)
     pixel = np.clip(np.floor((u[:, :2] + 1.0) / 2.0 * grid.size), 0, grid.size - 1)
-    theta = np.clip(np.round((u[:, 2:3] + 1.0) / 2.0 * 7.0), 0, 7)
+    last = grid.theta_bins - 1
+    theta = np.clip(np.round((u[:, 2:3] + 1.0) / 2.0 * last), 0, last)
     return np.concatenate([pixel, theta], axis=1).astype(np.int64)
 
 

@@ -32,9 +32,21 @@ def test_theta_snaps_circularly():
     assert g.snap_theta(np.pi / 16 - 1e-6) == 0 and g.snap_theta(np.pi / 16 + 1e-6) == 1
 
 
-@pytest.mark.parametrize("space", ["xyt", "6dof"])
-def test_round_trip_every_index(space):
-    g = ActionGrid(space)
+def test_a_fine_theta_grid_keeps_the_range_and_the_circular_snap():
+    """``env.theta_bins`` (the DDPG preset's 180): 1° steps over [0, π), the same conventions as 8 bins."""
+    g = ActionGrid("xyt", theta_bins=180)
+    assert g.sizes == (90, 90, 180) and g.levels == (8100, 180)
+    assert np.isclose(g.thetas[1], np.pi / 180) and np.isclose(g.thetas[-1], 179 * np.pi / 180)
+    np.testing.assert_allclose(ActionGrid("xyt").thetas, np.linspace(0.0, 7 * np.pi / 8, 8))
+    assert g.snap_theta(np.radians(37.4)) == 37 and g.snap_theta(np.pi - 0.001) == 0
+    assert g.snap_theta(np.radians(-2.0)) == 178
+    with pytest.raises(ValueError, match="theta_bins"):
+        ActionGrid("xyt", theta_bins=1)
+
+
+@pytest.mark.parametrize(("space", "bins"), [("xyt", 8), ("6dof", 8), ("xyt", 180)])
+def test_round_trip_every_index(space, bins):
+    g = ActionGrid(space, theta_bins=bins)
     rng = np.random.default_rng(0)
     for _ in range(200):
         a = np.array([rng.integers(n) for n in g.sizes])

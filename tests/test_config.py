@@ -41,6 +41,9 @@ def test_yaml_and_overrides(tmp_path):
         (["env.action_space=7dof"], "env.action_space"),
         (["env.workspace_x=[1]"], "env.workspace_x"),
         (["model.architecture=fcn", "env.action_space=6dof"], "model.architecture"),
+        (["env.theta_bins=1"], "env.theta_bins"),
+        (["env.theta_bins=361"], "env.theta_bins"),
+        (["model.architecture=fcn", "env.theta_bins=16"], "env.theta_bins"),
         (["noequals"], "noequals"),
     ],
 )

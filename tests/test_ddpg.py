@@ -13,6 +13,7 @@ from conftest import ROOT, run_cli, tiny_config
 
 from actor.env.env import make
 from actor.policy import ActorPolicy
+from common.actions import grid_from_config
 from common.config import ConfigError, load_config
 from common.episodes import read_episodes
 from common.masks import object_pixels
@@ -65,6 +66,15 @@ def test_scaling_to_the_workspace_and_the_mask():
     assert unit.min() >= -1 and unit.max() <= 1
     np.testing.assert_array_equal(to_grid(unit, grid), idx)
     np.testing.assert_array_equal(to_grid(np.array([[-5.0, 5.0, 0.0]]), grid), [[0, 89, 4]])
+    fine = grid_from_config(load_config(ROOT / "deploy/configs/dqn-ddpg.yaml").env)
+    assert fine.theta_bins == 180  # the preset's 1° θ: the paper's continuous θ, as fine as x and y
+    assert to_grid(np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), fine)[:, 2].tolist() == [
+        0,
+        90,
+        179,
+    ]
+    idx = np.array([[3, 4, 0], [5, 6, 37], [7, 8, 179]])
+    np.testing.assert_array_equal(to_grid(to_unit(torch.from_numpy(idx), fine).numpy(), fine), idx)
     allowed = np.zeros((1, 90, 90), bool)
     allowed[0, 60:63, 20:22] = True
     assert tuple(snap_to_mask(np.array([[0, 0, 2]]), allowed)[0]) == (60, 20, 2)
@@ -72,8 +82,6 @@ def test_scaling_to_the_workspace_and_the_mask():
 
 
 def make_config_grid():
-    from common.actions import grid_from_config
-
     return grid_from_config(_ddpg().env)
 
 

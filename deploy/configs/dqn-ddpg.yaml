@@ -1,6 +1,8 @@
 # The DDPG baseline of the paper's DQN comparison (Section 5.1, Fig. 5; appendix C; learner/ddpg.py):
 # ResNet-34 actor and critic over the heightmap, a small CNN over the in-hand image, continuous x, y, θ
-# scaled to the workspace (executed at the nearest pixel and θ bin), g selecting the pick or place output.
+# scaled to the workspace, g selecting the pick or place output. The action is executed and stored at the
+# nearest pixel (3.3 mm) and the nearest 1° of θ (env.theta_bins: 180), both finer than the gripper's
+# accuracy, so the executed action is as continuous as the paper's.
 # Trained through the same replay, actors and weights as the DQN runs; explores with Gaussian noise
 # (agent.ddpg_noise) and the same ε schedule; no demonstrations; actions only above existing objects.
 run:
@@ -8,6 +10,7 @@ run:
 env:
   task: 2s
   action_space: xyt
+  theta_bins: 180
 model:
   size: paper
 agent:
