@@ -14,45 +14,44 @@ A scene without any such pixel allows every pixel (an empty mask would leave no 
 from __future__ import annotations
 
 import numpy as np
+import torch
+import torch.nn.functional as F
 
 from common.config import AgentConfig
 
 MASKS = ("none", "objects")
 
+Heights = np.ndarray | torch.Tensor
 
-def object_pixels(heightmap: np.ndarray, min_height: float, window: int = 0) -> np.ndarray:
-    """(B, S, S) heights → (B, S, S) bool: pixels whose window holds a height above ``min_height``."""
-    hm = np.asarray(heightmap)
-    if hm.ndim != 3:
-        raise ValueError(f"heightmap must have shape (B, S, S), got {hm.shape}")
+
+def object_pixels(heightmap: Heights, min_height: float, window: int = 0) -> Heights:
+    """(B, S, S) heights → (B, S, S) bool: pixels whose window holds a height above ``min_height``. A numpy
+    array gives a numpy array; a tensor gives a tensor on its device, so a learner on a GPU masks its
+    batches where they are."""
     if window < 0:
         raise ValueError(f"mask window must be >= 0, got {window}")
+    is_numpy = not isinstance(heightmap, torch.Tensor)
+    hm = torch.from_numpy(np.ascontiguousarray(heightmap)) if is_numpy else heightmap
+    if hm.ndim != 3:
+        raise ValueError(f"heightmap must have shape (B, S, S), got {tuple(hm.shape)}")
     occupied = hm > min_height
     if window > 0:
         occupied = _window_any(occupied, window)
-    empty = ~occupied.reshape(occupied.shape[0], -1).any(axis=1)
-    occupied[empty] = True
-    return occupied
+    empty = ~occupied.flatten(1).any(dim=1)
+    occupied = occupied | empty[:, None, None]
+    return occupied.numpy() if is_numpy else occupied
 
 
-def _window_any(occupied: np.ndarray, w: int) -> np.ndarray:
-    """Whether any cell of rows i−w..i+w−1, columns j−w..j+w−1 (clipped to the image) is set: a box sum over
-    an integral image, every pixel at once."""
-    b, s, _ = occupied.shape
-    integral = np.zeros((b, s + 1, s + 1), np.int32)
-    integral[:, 1:, 1:] = occupied.astype(np.int32).cumsum(axis=1).cumsum(axis=2)
-    lo = np.clip(np.arange(s) - w, 0, s)
-    hi = np.clip(np.arange(s) + w, 0, s)
-    box = (
-        integral[:, hi[:, None], hi[None, :]]
-        - integral[:, lo[:, None], hi[None, :]]
-        - integral[:, hi[:, None], lo[None, :]]
-        + integral[:, lo[:, None], lo[None, :]]
-    )
-    return box > 0
+def _window_any(occupied: torch.Tensor, w: int) -> torch.Tensor:
+    """Whether any cell of rows i−w..i+w−1, columns j−w..j+w−1 (clipped to the image) is set: a box sum as
+    two 1-D convolutions over zero padding, every pixel at once (on CPU as fast as an integral image)."""
+    x = F.pad(occupied[:, None].to(torch.float32), (w, w - 1, w, w - 1))
+    ones = torch.ones(2 * w, dtype=x.dtype, device=x.device)
+    x = F.conv2d(F.conv2d(x, ones.view(1, 1, -1, 1)), ones.view(1, 1, 1, -1))
+    return x[:, 0] > 0.5
 
 
-def action_mask(heightmap: np.ndarray, agent: AgentConfig) -> np.ndarray | None:
+def action_mask(heightmap: Heights, agent: AgentConfig) -> Heights | None:
     """The greedy chain's pixel mask under ``agent.action_mask`` (None: no mask), (B, S, S) bool."""
     if agent.action_mask == "none":
         return None

@@ -245,9 +245,9 @@ class Policy(ActingBase):
         """``agent.action_mask`` of a heightmap batch as a tensor on this device (None without a mask)."""
         if self.cfg.agent.action_mask == "none":
             return None
-        if isinstance(hm, torch.Tensor):
-            hm = hm.float().cpu().numpy()
-        return self._tensor(action_mask(hm, self.cfg.agent))
+        if not isinstance(hm, torch.Tensor):
+            hm = self._tensor(hm)
+        return action_mask(hm, self.cfg.agent)
 
     @torch.inference_mode()
     def act(

@@ -55,6 +55,18 @@ def test_object_pixels_window_matches_a_direct_scan():
         object_pixels(hm[0], 0.01, 4)
 
 
+def test_a_tensor_batch_is_masked_as_a_tensor_with_the_same_pixels():
+    """The learner masks its (float16-stored) batches where they are, without a round trip through numpy."""
+    rng = np.random.default_rng(1)
+    hm = (rng.random((8, 90, 90)) < 0.002).astype(np.float32) * 0.03
+    hm[3] = 0.0
+    for w in (0, 1, 4):
+        expect = object_pixels(hm, 0.01, w)
+        got = object_pixels(torch.from_numpy(hm).half(), 0.01, w)
+        assert isinstance(got, torch.Tensor) and got.dtype == torch.bool
+        np.testing.assert_array_equal(got.numpy(), expect)
+
+
 @pytest.mark.parametrize("architecture", ["asrse3", "fcn"])
 def test_masked_greedy_and_random_actions_land_above_objects(architecture):
     cfg = tiny_config("agent.action_mask=objects", f"model.architecture={architecture}")
