@@ -44,7 +44,7 @@ def object_pixels(heightmap: Heights, min_height: float, window: int = 0) -> Hei
 
 def _window_any(occupied: torch.Tensor, w: int) -> torch.Tensor:
     """Whether any cell of rows i−w..i+w−1, columns j−w..j+w−1 (clipped to the image) is set: a box sum as
-    two 1-D convolutions over zero padding, every pixel at once (on CPU as fast as an integral image)."""
+    two 1-D convolutions over zero padding, every pixel at once (on CPU within 15 % of an integral image)."""
     x = F.pad(occupied[:, None].to(torch.float32), (w, w - 1, w, w - 1))
     ones = torch.ones(2 * w, dtype=x.dtype, device=x.device)
     x = F.conv2d(F.conv2d(x, ones.view(1, 1, -1, 1)), ones.view(1, 1, 1, -1))
