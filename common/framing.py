@@ -155,9 +155,8 @@ class RecordFormat:
     def pack(self, payload: bytes, kind: int = 0) -> bytes:
         """Head plus ``payload``."""
         fields = (kind,) if self.typed else ()
-        return self.head.pack(self.magic, *fields, len(payload), self.checksum(payload, kind)) + bytes(
-            payload
-        )
+        head = self.head.pack(self.magic, *fields, len(payload), self.checksum(payload, kind))
+        return head + bytes(payload)
 
     def parse(self, buf: memoryview, offset: int) -> Record | str:
         """The record at ``offset`` of ``buf``, or a description of why there is none."""

@@ -3,6 +3,8 @@ where the gripper is above an object, on real scenes of the simulator (2s, 4s, h
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -53,6 +55,10 @@ def test_object_pixels_window_matches_a_direct_scan():
                 assert mask[b, i, j] == expect, (b, i, j, w)
     with pytest.raises(ValueError, match="shape"):
         object_pixels(hm[0], 0.01, 4)
+    frozen = np.frombuffer(hm.tobytes(), np.float32).reshape(hm.shape)  # read-only, as a decoded message
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # torch warns on a non-writable array it is handed
+        np.testing.assert_array_equal(object_pixels(frozen, 0.01, 4), object_pixels(hm, 0.01, 4))
 
 
 def test_a_tensor_batch_is_masked_as_a_tensor_with_the_same_pixels():
