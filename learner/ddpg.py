@@ -58,7 +58,7 @@ COMPACT_BLOCKS = (1, 1, 1, 1)
 STAGE_CHANNELS = (64, 128, 256, 512)
 HIDDEN = 256  # units of the fully connected layers (× model.width)
 ACTION_FEATURES = 64  # critic's action encoding (× model.width)
-ARCH_VERSION = 1
+ARCH_VERSION = 2  # 2: the scene's feature map is flattened, not pooled
 
 
 def _ch(base: int, width: float) -> int:
@@ -92,9 +92,12 @@ class BasicBlock(nn.Module):
 
 
 class ResNetEncoder(nn.Module):
-    """ResNet-34 layout (7×7/2 stem, 3×3/2 max pool, four stages) over I; global average pool → a vector."""
+    """ResNet-34 layout (7×7/2 stem, 3×3/2 max pool, four stages) over I, the last feature map flattened.
 
-    def __init__(self, blocks: Sequence[int], width: float) -> None:
+    Flattened (3×3 cells at 90 px), as the paper describes, rather than average-pooled as in the
+    classification ResNet."""
+
+    def __init__(self, blocks: Sequence[int], width: float, heightmap_size: int) -> None:
         super().__init__()
         chans = [_ch(c, width) for c in STAGE_CHANNELS]
         self.stem = nn.Conv2d(1, chans[0], 7, 2, 3)
@@ -105,11 +108,12 @@ class ResNetEncoder(nn.Module):
                 layers.append(BasicBlock(cin, cout, 2 if stage > 0 and i == 0 else 1))
                 cin = cout
         self.stages = nn.Sequential(*layers)
-        self.features = cin
+        with torch.no_grad():
+            self.features = self(torch.zeros(1, heightmap_size, heightmap_size)).shape[1]
 
     def forward(self, heightmap: torch.Tensor) -> torch.Tensor:
         x = F.max_pool2d(F.relu(self.stem(heightmap[:, None] * HEIGHT_SCALE)), 3, 2, 1)
-        return F.adaptive_avg_pool2d(self.stages(x), 1).flatten(1)
+        return self.stages(x).flatten(1)
 
 
 class HandEncoder(nn.Module):
@@ -140,9 +144,10 @@ def _select(out: torch.Tensor, holding: torch.Tensor) -> torch.Tensor:
 class DDPGActor(nn.Module):
     """μ(s): (B, 3) actions in [−1, 1] (x, y, θ) of the head g selects."""
 
-    def __init__(self, blocks: Sequence[int], width: float, hand_channels: int) -> None:
+    def __init__(self, blocks: Sequence[int], width: float, hand_channels: int, heightmap_size: int) -> None:
         super().__init__()
-        self.scene, self.hand = ResNetEncoder(blocks, width), HandEncoder(hand_channels, width)
+        self.scene = ResNetEncoder(blocks, width, heightmap_size)
+        self.hand = HandEncoder(hand_channels, width)
         hidden = _ch(HIDDEN, width)
         self.fc = nn.Sequential(
             nn.Linear(self.scene.features + self.hand.features, hidden), nn.ReLU(), nn.Linear(hidden, 6)
@@ -156,9 +161,10 @@ class DDPGActor(nn.Module):
 class DDPGCritic(nn.Module):
     """Q(s, a): (B,) of the head g selects, a = (B, 3) in [−1, 1]."""
 
-    def __init__(self, blocks: Sequence[int], width: float, hand_channels: int) -> None:
+    def __init__(self, blocks: Sequence[int], width: float, hand_channels: int, heightmap_size: int) -> None:
         super().__init__()
-        self.scene, self.hand = ResNetEncoder(blocks, width), HandEncoder(hand_channels, width)
+        self.scene = ResNetEncoder(blocks, width, heightmap_size)
+        self.hand = HandEncoder(hand_channels, width)
         feat, hidden = _ch(ACTION_FEATURES, width), _ch(HIDDEN, width)
         self.action = nn.Sequential(nn.Linear(3, feat), nn.ReLU())
         self.fc = nn.Sequential(
@@ -183,8 +189,8 @@ class DDPGNets(nn.Module):
         super().__init__()
         blocks = PAPER_BLOCKS if cfg.model.size == "paper" else COMPACT_BLOCKS
         c = in_hand_channels(cfg.env.action_space)
-        self.actor = DDPGActor(blocks, cfg.model.width, c)
-        self.critic = DDPGCritic(blocks, cfg.model.width, c)
+        self.actor = DDPGActor(blocks, cfg.model.width, c, cfg.env.heightmap_size)
+        self.critic = DDPGCritic(blocks, cfg.model.width, c, cfg.env.heightmap_size)
 
 
 def to_unit(action: torch.Tensor, grid: ActionGrid) -> torch.Tensor:

@@ -36,7 +36,7 @@ def test_paper_networks_are_resnet34_actor_and_critic_with_pick_and_place_heads(
         blocks = [m for m in net.scene.stages if isinstance(m, BasicBlock)]
         assert len(blocks) == 16  # 3 + 4 + 6 + 3: ResNet-34's basic blocks (+ the stem = 33 conv layers + FC)
         assert [blocks[i].conv2.out_channels for i in (0, 3, 7, 13)] == [64, 128, 256, 512]
-        assert net.scene.features == 512 and net.hand.features == 64 * 9
+        assert net.scene.features == 512 * 3 * 3 and net.hand.features == 64 * 9
         assert 21.2e6 < parameter_count(net.scene) < 21.4e6  # torchvision's resnet34 convs: 21.28 M
     assert nets.actor.fc[-1].out_features == 6  # two 3-vectors (x, y, θ): pick and place
     assert nets.critic.fc[-1].out_features == 2 and nets.critic.action[0].in_features == 3
