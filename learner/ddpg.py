@@ -10,10 +10,11 @@ runs); ``model.width`` scales every channel count. Like the project's other nets
 Acting (``DDPGPolicy``, what an actor imports) scales the action to the workspace: x, y to the pixel grid,
 θ to the grid's range [0, π − π/n]. The env and the wire take grid indices, so the executed and stored
 action is the nearest pixel and the nearest θ bin. The DDPG preset's grid has 180 θ bins (1°), so neither
-loses anything the gripper could use: the pixel is the paper's 3.3 mm accuracy bound, and the nearest degree
-(at most 0.5° off) moves a 3 cm block's corner by under 0.2 mm. With the paper's 8 bins θ would be quantised to 22.5°. Exploration: Gaussian
-noise of σ = ``agent.ddpg_noise`` on the tanh outputs, and ε-random actions as for DQN. With
-``agent.action_mask: objects`` the pixel snaps to the nearest allowed one (common/masks.py).
+loses anything the gripper could use: the pixel is the paper's 3.3 mm accuracy bound, and the nearest
+degree (at most 0.5° off) moves a 3 cm block's corner by under 0.2 mm. With the paper's 8 bins θ would be
+quantised to 22.5°. Exploration: Gaussian noise of σ = ``agent.ddpg_noise`` on the tanh outputs, and
+ε-random actions as for DQN. With ``agent.action_mask: objects`` the pixel snaps to the nearest allowed one
+(common/masks.py).
 
 Training (``DDPGAgent.update``, through the same learner service, replay and weights): the critic regresses
 r + γ (1 − done) Q̄(s', μ̄(s')) with the Huber loss at the stored action, the actor ascends Q(s, μ(s)); target
