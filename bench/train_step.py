@@ -80,9 +80,15 @@ def matmul_peak(device: torch.device, dtype: torch.dtype, n: int) -> float:
     return 2 * n**3 / best
 
 
-def bench_one(overrides: list[str], batch_size: int, warmup: int, steps: int) -> dict:
+def bench_one(
+    overrides: list[str], batch_size: int, warmup: int, steps: int, every_rotation: bool = False
+) -> dict:
+    """Time ``Agent.update``; ``every_rotation`` times FCN DQN's baseline path (the U-Net on all eight θ
+    copies, as its imitation losses need) instead of the stored θ's copy alone."""
     cfg = load_config(None, overrides)
     agent = Agent(cfg)
+    if every_rotation:
+        agent.taken_rotation_only = False
     batch = synthetic_batch(cfg, batch_size, np.random.default_rng(0))
     for _ in range(warmup):
         agent.update(batch)
@@ -170,16 +176,21 @@ def bench_grid(args: argparse.Namespace, peaks: dict[str, float]) -> list[dict]:
                         f"learner.precision={prec}",
                         f"learner.batch_size={args.batch}",
                     ]
-                    r = bench_one(overrides, args.batch, args.warmup, args.steps)
-                    r.update(repr=rep, size=size, algo=algo, precision=prec, width=args.width)
-                    r["fraction_of_peak"] = r["achieved_flops"] / peaks[prec]
-                    rows.append(r)
-                    print(
-                        f"{rep:<12} {size:<8} {algo:<6} {prec:<5} {r['seconds_per_step']:>9.4f} "
-                        f"{r['flops_per_step'] / 1e9:>9.1f} {r['achieved_flops'] / 1e12:>8.3f} "
-                        f"{100 * r['fraction_of_peak']:>5.1f}%",
-                        flush=True,
+                    # FCN DQN also times its eight-θ baseline path in the same run
+                    variants = [(rep, False)] + (
+                        [("fcn-xyt-8θ", True)] if rep == "fcn-xyt" and algo == "dqn" else []
                     )
+                    for label, every_rotation in variants:
+                        r = bench_one(overrides, args.batch, args.warmup, args.steps, every_rotation)
+                        r.update(repr=label, size=size, algo=algo, precision=prec, width=args.width)
+                        r["fraction_of_peak"] = r["achieved_flops"] / peaks[prec]
+                        rows.append(r)
+                        print(
+                            f"{label:<12} {size:<8} {algo:<6} {prec:<5} {r['seconds_per_step']:>9.4f} "
+                            f"{r['flops_per_step'] / 1e9:>9.1f} {r['achieved_flops'] / 1e12:>8.3f} "
+                            f"{100 * r['fraction_of_peak']:>5.1f}%",
+                            flush=True,
+                        )
     return rows
 
 

@@ -307,6 +307,9 @@ class Agent(Policy):
         self.imitation = [imitation_loss(ac, level) for level in range(1, n_levels + 1)]
         self.imitation_weight = imitation_weight(ac)
         self.uses_td = ac.algorithm != "bc"
+        # FCN DQN reads Q only at the stored θ: one U-Net pass a sample instead of eight (imitation terms
+        # range over every action, so they need all eight); its q_max/q1 is then the max over that θ's map
+        self.taken_rotation_only = self.nets.spec.architecture == "fcn" and self.imitation == [None]
         self.schema = WireSpec.from_config(cfg).schema
         self.step = 0
 
@@ -342,10 +345,16 @@ class Agent(Policy):
         """One gradient step on a batch; returns per-term and per-level losses, TD errors and Q statistics."""
         t = self._batch_tensors(batch)
         with autocast(self.device, self.amp):
-            qs = evaluate_chain(self.nets, self.encoder, t["hm"], t["ih"], t["g"], t["action"])
+            if self.taken_rotation_only:
+                q1, _ = self.nets.q1(t["hm"], t["ih"], rotation=t["action"][:, 2])
+                qs = [select_head(q1, t["g"])]
+            else:
+                qs = evaluate_chain(self.nets, self.encoder, t["hm"], t["ih"], t["g"], t["action"])
             targets = self._targets(t) if self.uses_td else None
         qs = [q.float() for q in qs]
         levels = to_levels(t["action"], self.nets)
+        if self.taken_rotation_only:  # index into the stored θ's map alone
+            levels = levels % (self.nets.spec.heightmap_size**2)
         metrics: dict[str, torch.Tensor] = {}
         loss = torch.zeros((), device=self.device)
         for i, q in enumerate(qs):

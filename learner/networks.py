@@ -214,26 +214,30 @@ def rotation_grids(thetas: torch.Tensor, size: int) -> torch.Tensor:
 class FCNQ(nn.Module):
     """FCN baseline (x-y-θ): the q1 U-Net on 8 rotated copies of the padded heightmap, maps rotated back.
 
-    ``forward(heightmap (B,1,128,128), in_hand)`` → (Q (B,2,8,128,128), e(s) of the unrotated copy)."""
+    ``forward(heightmap (B,1,128,128), in_hand)`` → (Q (B,2,8,128,128), e(s) of the unrotated copy). With
+    ``rotation`` (B,) θ indices, only each sample's own rotated copy: Q (B,2,1,128,128), a DQN loss that reads
+    Q at the stored θ alone costs one U-Net pass a sample instead of eight."""
 
     def __init__(self, in_hand_channels: int, width: float, thetas: torch.Tensor) -> None:
         super().__init__()
         self.unet = UNetQ1(in_hand_channels, width)
         self.register_buffer("thetas", thetas.float(), persistent=False)
 
-    def forward(self, heightmap: torch.Tensor, in_hand: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, heightmap: torch.Tensor, in_hand: torch.Tensor, rotation: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         b, _, h, w = heightmap.shape
-        k = self.thetas.shape[0]
-        grids = rotation_grids(self.thetas, h).to(heightmap.dtype)
-        rotated = F.grid_sample(
-            heightmap.repeat_interleave(k, 0),
-            grids.repeat(b, 1, 1, 1),
-            align_corners=False,
-            padding_mode="zeros",
-        )
-        q, e = self.unet(rotated, in_hand.repeat_interleave(k, 0))
-        back = rotation_grids(-self.thetas, h).to(q.dtype)
-        q = F.grid_sample(q, back.repeat(b, 1, 1, 1), align_corners=False, padding_mode="zeros")
+        if rotation is None:  # every sample × every θ, sample-major
+            k = self.thetas.shape[0]
+            thetas = self.thetas.repeat(b)
+            heightmap, in_hand = heightmap.repeat_interleave(k, 0), in_hand.repeat_interleave(k, 0)
+        else:
+            k, thetas = 1, self.thetas[rotation]
+        grids = rotation_grids(thetas, h).to(heightmap.dtype)
+        rotated = F.grid_sample(heightmap, grids, align_corners=False, padding_mode="zeros")
+        q, e = self.unet(rotated, in_hand)
+        back = rotation_grids(-thetas, h).to(q.dtype)
+        q = F.grid_sample(q, back, align_corners=False, padding_mode="zeros")
         return q.view(b, k, 2, h, w).transpose(1, 2), e.view(b, k, *e.shape[1:])[:, 0]
 
 
@@ -276,12 +280,20 @@ class QNetworks(nn.Module):
         lo = (PAD_SIZE - self.spec.heightmap_size) // 2
         return q[..., lo : lo + self.spec.heightmap_size, lo : lo + self.spec.heightmap_size]
 
-    def q1(self, heightmap: torch.Tensor, in_hand: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Q over pixels (B, 2, H·W) — FCN: (B, 2, 8·H·W), θ-major — and e(s)."""
+    def q1(
+        self, heightmap: torch.Tensor, in_hand: torch.Tensor, rotation: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q over pixels (B, 2, H·W) — FCN: (B, 2, 8·H·W), θ-major, or with ``rotation`` (B,) θ indices only
+        that θ's map, (B, 2, H·W) — and e(s)."""
         x = self.pad(heightmap)
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
-        q, e = self.nets[0](x, in_hand)
+        if rotation is not None:
+            if self.spec.architecture != "fcn":
+                raise ValueError("q1(rotation=...) is the FCN's; ASRSE3's q1 has no θ maps")
+            q, e = self.nets[0](x, in_hand, rotation)
+        else:
+            q, e = self.nets[0](x, in_hand)
         return self.unpad(q).flatten(2), e
 
     def head(self, level: int, image: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:

@@ -1,5 +1,7 @@
 """learner.agent: greedy chain vs brute force, exploration, hand-built targets, updates, state round trips."""
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -198,6 +200,27 @@ def test_update_metrics_for_every_algorithm(arch, space, algo):
     res = agent.act(obs_of(batch))
     assert res.actions.shape == (2, 3 if space == "xyt" else 6)
     assert len(res.q_values) == n_levels
+
+
+def test_fcn_dqn_reads_only_the_stored_rotation_and_matches_the_full_pass():
+    """FCN DQN's loss needs Q at the stored θ only: the one-rotation path gives the eight-rotation path's
+    predictions, loss and updated weights (fp32)."""
+    torch.manual_seed(0)
+    cfg = make_cfg("model.architecture=fcn", "agent.algorithm=dqn", "learner.precision=fp32")
+    fast = Agent(cfg)
+    assert fast.taken_rotation_only
+    full = copy.deepcopy(fast)
+    full.taken_rotation_only = False
+    batch = make_batch(cfg, 3, np.random.default_rng(7))
+    batch.action[:, 2] = [1, 4, 7]  # three different θ maps
+    m_fast, m_full = fast.update(batch), full.update(batch)
+    for key in ("loss", "q_pred/q1", "target/q1", "td_error/q1"):
+        assert m_fast[key] == pytest.approx(m_full[key], rel=1e-4, abs=1e-6), key
+    for a, b in zip(fast.nets.parameters(), full.nets.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    for algo in ("sdqfd", "dqfd", "adet", "bc"):  # imitation terms range over every θ
+        assert not Agent(make_cfg("model.architecture=fcn", f"agent.algorithm={algo}")).taken_rotation_only
+    assert not Agent(make_cfg("agent.algorithm=dqn")).taken_rotation_only
 
 
 def test_update_reduces_loss_on_a_fixed_batch():
