@@ -83,12 +83,12 @@ def matmul_peak(device: torch.device, dtype: torch.dtype, n: int) -> float:
 def bench_one(
     overrides: list[str], batch_size: int, warmup: int, steps: int, every_rotation: bool = False
 ) -> dict:
-    """Time ``Agent.update``; ``every_rotation`` times FCN DQN's baseline path (the U-Net on all eight θ
-    copies, as its imitation losses need) instead of the stored θ's copy alone."""
+    """Time ``Agent.update``; ``every_rotation`` times the FCN's baseline path (the U-Net on all eight θ copies
+    of every row) instead of the stored θ's copy alone on the rows no imitation term reads."""
     cfg = load_config(None, overrides)
     agent = Agent(cfg)
     if every_rotation:
-        agent.taken_rotation_only = False
+        agent.fcn_partial_maps = False
     batch = synthetic_batch(cfg, batch_size, np.random.default_rng(0))
     for _ in range(warmup):
         agent.update(batch)
@@ -176,10 +176,8 @@ def bench_grid(args: argparse.Namespace, peaks: dict[str, float]) -> list[dict]:
                         f"learner.precision={prec}",
                         f"learner.batch_size={args.batch}",
                     ]
-                    # FCN DQN also times its eight-θ baseline path in the same run
-                    variants = [(rep, False)] + (
-                        [("fcn-xyt-8θ", True)] if rep == "fcn-xyt" and algo == "dqn" else []
-                    )
+                    # the FCN also times its eight-θ baseline path in the same run
+                    variants = [(rep, False)] + ([("fcn-xyt-8θ", True)] if rep == "fcn-xyt" else [])
                     for label, every_rotation in variants:
                         r = bench_one(overrides, args.batch, args.warmup, args.steps, every_rotation)
                         r.update(repr=label, size=size, algo=algo, precision=prec, width=args.width)

@@ -41,6 +41,10 @@ class ActResult:
     explored: np.ndarray  # (B,) bool, True where the action is ε-random
 
 
+UNREAD_Q = (
+    -1.0e4
+)  # FCN θ maps the loss does not read (Agent._fcn_q1): below any Q, finite so 0-weighted terms stay 0
+
 _SHORT_NAMES = {"hm": "heightmap", "ih": "in_hand", "g": "holding", "next_hm": "next_heightmap"}
 _SHORT_NAMES |= {"next_ih": "next_in_hand", "next_g": "next_holding"}
 
@@ -307,9 +311,9 @@ class Agent(Policy):
         self.imitation = [imitation_loss(ac, level) for level in range(1, n_levels + 1)]
         self.imitation_weight = imitation_weight(ac)
         self.uses_td = ac.algorithm != "bc"
-        # FCN DQN reads Q only at the stored θ: one U-Net pass a sample instead of eight (imitation terms
-        # range over every action, so they need all eight); its q_max/q1 is then the max over that θ's map
-        self.taken_rotation_only = self.nets.spec.architecture == "fcn" and self.imitation == [None]
+        self.fcn_partial_maps = (
+            self.nets.spec.architecture == "fcn"
+        )  # False: the baseline path (bench, tests)
         self.schema = WireSpec.from_config(cfg).schema
         self.step = 0
 
@@ -341,20 +345,38 @@ class Agent(Policy):
         q1_next_max = q1_next.amax(dim=1)
         return one_step_targets(inner, t["reward"], t["done"], q1_next_max, gamma)
 
+    def _fcn_q1(self, t: dict[str, torch.Tensor], read_all: np.ndarray) -> torch.Tensor:
+        """FCN's q1 for the loss, (B, 2, 8·H·W): all eight θ maps on the ``read_all`` rows (the expert rows an
+        imitation term reads; it ranges over every action), elsewhere only the stored θ's map (all the TD
+        loss reads), the other maps at a floor no loss term or max picks. One U-Net pass instead of eight on
+        those rows, with the same loss and gradients (no layer mixes samples); q_max/q1 there is the max over
+        the stored θ's map."""
+        b, s2 = len(read_all), self.nets.spec.heightmap_size**2
+        if read_all.all():
+            return self.nets.q1(t["hm"], t["ih"])[0]
+        dev = self.device
+        full, part = (torch.from_numpy(np.flatnonzero(m)).to(dev) for m in (read_all, ~read_all))
+        theta = t["action"][part, 2]
+        one, _ = self.nets.q1(t["hm"][part], t["ih"][part], rotation=theta)  # (n, 2, H·W)
+        q = torch.full((b, 2, 8, s2), UNREAD_Q, dtype=one.dtype, device=dev)
+        q = q.index_put((part[:, None], torch.arange(2, device=dev)[None], theta[:, None]), one)
+        if len(full):
+            every, _ = self.nets.q1(t["hm"][full], t["ih"][full])
+            q = q.index_put((full,), every.view(len(full), 2, 8, s2).to(q.dtype))
+        return q.flatten(2)
+
     def update(self, batch: TransitionBatch) -> dict[str, float]:
         """One gradient step on a batch; returns per-term and per-level losses, TD errors and Q statistics."""
         t = self._batch_tensors(batch)
         with autocast(self.device, self.amp):
-            if self.taken_rotation_only:
-                q1, _ = self.nets.q1(t["hm"], t["ih"], rotation=t["action"][:, 2])
-                qs = [select_head(q1, t["g"])]
+            if self.fcn_partial_maps:
+                read_all = batch.expert if self.imitation[0] is not None else np.zeros(len(batch), bool)
+                qs = [select_head(self._fcn_q1(t, read_all), t["g"])]
             else:
                 qs = evaluate_chain(self.nets, self.encoder, t["hm"], t["ih"], t["g"], t["action"])
             targets = self._targets(t) if self.uses_td else None
         qs = [q.float() for q in qs]
         levels = to_levels(t["action"], self.nets)
-        if self.taken_rotation_only:  # index into the stored θ's map alone
-            levels = levels % (self.nets.spec.heightmap_size**2)
         metrics: dict[str, torch.Tensor] = {}
         loss = torch.zeros((), device=self.device)
         for i, q in enumerate(qs):

@@ -202,25 +202,26 @@ def test_update_metrics_for_every_algorithm(arch, space, algo):
     assert len(res.q_values) == n_levels
 
 
-def test_fcn_dqn_reads_only_the_stored_rotation_and_matches_the_full_pass():
-    """FCN DQN's loss needs Q at the stored θ only: the one-rotation path gives the eight-rotation path's
-    predictions, loss and updated weights (fp32)."""
+@pytest.mark.parametrize("algo", ALGOS)
+def test_fcn_update_computes_unread_maps_nowhere_and_matches_the_full_pass(algo):
+    """The FCN's loss runs the U-Net on every θ copy only for rows an imitation term reads (expert rows; none
+    for DQN) and on the stored θ's copy elsewhere: same loss, Q statistics and updated weights (fp32) as
+    running all eight copies of every row."""
     torch.manual_seed(0)
-    cfg = make_cfg("model.architecture=fcn", "agent.algorithm=dqn", "learner.precision=fp32")
+    cfg = make_cfg("model.architecture=fcn", f"agent.algorithm={algo}", "learner.precision=fp32")
     fast = Agent(cfg)
-    assert fast.taken_rotation_only
     full = copy.deepcopy(fast)
-    full.taken_rotation_only = False
-    batch = make_batch(cfg, 3, np.random.default_rng(7))
+    full.fcn_partial_maps = False
+    batch = make_batch(cfg, 3, np.random.default_rng(7), expert=np.array([True, False, False]))
     batch.action[:, 2] = [1, 4, 7]  # three different θ maps
     m_fast, m_full = fast.update(batch), full.update(batch)
-    for key in ("loss", "q_pred/q1", "target/q1", "td_error/q1"):
-        assert m_fast[key] == pytest.approx(m_full[key], rel=1e-4, abs=1e-6), key
+    assert m_fast.keys() == m_full.keys()
+    for key in m_full:
+        if key != "q_max/q1":  # over the computed maps only (the stored θ's, on non-expert rows)
+            assert m_fast[key] == pytest.approx(m_full[key], rel=1e-4, abs=1e-6), key
     for a, b in zip(fast.nets.parameters(), full.nets.parameters(), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
-    for algo in ("sdqfd", "dqfd", "adet", "bc"):  # imitation terms range over every θ
-        assert not Agent(make_cfg("model.architecture=fcn", f"agent.algorithm={algo}")).taken_rotation_only
-    assert not Agent(make_cfg("agent.algorithm=dqn")).taken_rotation_only
+    assert Agent(make_cfg(f"agent.algorithm={algo}")).fcn_partial_maps is False  # ASRSE3: one q1 pass anyway
 
 
 def test_update_reduces_loss_on_a_fixed_batch():
