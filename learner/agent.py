@@ -41,9 +41,8 @@ class ActResult:
     explored: np.ndarray  # (B,) bool, True where the action is ε-random
 
 
-UNREAD_Q = (
-    -1.0e4
-)  # FCN θ maps the loss does not read (Agent._fcn_q1): below any Q, finite so 0-weighted terms stay 0
+# FCN θ maps the loss does not read (Agent._fcn_q1): below any Q, finite so 0-weighted terms stay 0
+UNREAD_Q = -1.0e4
 
 _SHORT_NAMES = {"hm": "heightmap", "ih": "in_hand", "g": "holding", "next_hm": "next_heightmap"}
 _SHORT_NAMES |= {"next_ih": "next_in_hand", "next_g": "next_holding"}
@@ -311,9 +310,8 @@ class Agent(Policy):
         self.imitation = [imitation_loss(ac, level) for level in range(1, n_levels + 1)]
         self.imitation_weight = imitation_weight(ac)
         self.uses_td = ac.algorithm != "bc"
-        self.fcn_partial_maps = (
-            self.nets.spec.architecture == "fcn"
-        )  # False: the baseline path (bench, tests)
+        # False times the FCN's all-θ baseline path (bench, tests)
+        self.fcn_partial_maps = self.nets.spec.architecture == "fcn"
         self.schema = WireSpec.from_config(cfg).schema
         self.step = 0
 

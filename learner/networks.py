@@ -215,7 +215,7 @@ class FCNQ(nn.Module):
     """FCN baseline (x-y-θ): the q1 U-Net on 8 rotated copies of the padded heightmap, maps rotated back.
 
     ``forward(heightmap (B,1,128,128), in_hand)`` → (Q (B,2,8,128,128), e(s) of the unrotated copy). With
-    ``rotation`` (B,) θ indices, only each sample's own rotated copy: Q (B,2,1,128,128), a DQN loss that reads
+    ``rotation`` (B,) θ indices, only each sample's own rotated copy: Q (B,2,1,128,128), so a loss that reads
     Q at the stored θ alone costs one U-Net pass a sample instead of eight."""
 
     def __init__(self, in_hand_channels: int, width: float, thetas: torch.Tensor) -> None:
