@@ -350,17 +350,18 @@ class Agent(Policy):
         those rows, with the same loss and gradients (no layer mixes samples); q_max/q1 there is the max over
         the stored θ's map."""
         b, s2 = len(read_all), self.nets.spec.heightmap_size**2
+        n_theta = self.nets.spec.levels[0] // s2
         if read_all.all():
             return self.nets.q1(t["hm"], t["ih"])[0]
         dev = self.device
         full, part = (torch.from_numpy(np.flatnonzero(m)).to(dev) for m in (read_all, ~read_all))
         theta = t["action"][part, 2]
         one, _ = self.nets.q1(t["hm"][part], t["ih"][part], rotation=theta)  # (n, 2, H·W)
-        q = torch.full((b, 2, 8, s2), UNREAD_Q, dtype=one.dtype, device=dev)
+        q = torch.full((b, 2, n_theta, s2), UNREAD_Q, dtype=one.dtype, device=dev)
         q = q.index_put((part[:, None], torch.arange(2, device=dev)[None], theta[:, None]), one)
         if len(full):
             every, _ = self.nets.q1(t["hm"][full], t["ih"][full])
-            q = q.index_put((full,), every.view(len(full), 2, 8, s2).to(q.dtype))
+            q = q.index_put((full,), every.view(len(full), 2, n_theta, s2).to(q.dtype))
         return q.flatten(2)
 
     def update(self, batch: TransitionBatch) -> dict[str, float]:
