@@ -17,9 +17,10 @@ quantised to 22.5°. Exploration: Gaussian noise of σ = ``agent.ddpg_noise`` on
 (common/masks.py).
 
 Training (``DDPGAgent.update``, through the same learner service, replay and weights): the critic regresses
-r + γ (1 − done) Q̄(s', μ̄(s')) with the Huber loss at the stored action, the actor ascends Q(s, μ(s)); target
-nets are hard copies every ``learner.target_update`` steps, as for the Q learners. Weights messages carry the
-actor network only (what actors run).
+r + γ (1 − done) Q̄(s', μ̄(s')) with the Huber loss at the stored action, the actor ascends Q(s, μ(s)) less a
+small penalty on its pre-tanh outputs (``PRE_TANH_PENALTY``, our choice: it keeps tanh out of saturation);
+target nets are hard copies every ``learner.target_update`` steps, as for the Q learners. Weights messages
+carry the actor network only (what actors run).
 """
 
 from __future__ import annotations
@@ -58,8 +59,16 @@ PAPER_BLOCKS = (3, 4, 6, 3)  # ResNet-34
 COMPACT_BLOCKS = (1, 1, 1, 1)
 STAGE_CHANNELS = (64, 128, 256, 512)
 HIDDEN = 256  # units of the fully connected layers (× model.width)
-ACTION_FEATURES = 64  # critic's action encoding (× model.width)
-ARCH_VERSION = 2  # 2: the scene's feature map is flattened, not pooled
+# The critic's action encoding keeps 64 units at every width. Scaled with the net (8 at width 0.125) the
+# 3-vector drowned among the scene's features: on a fixed 2s place the critic's TD loss had not moved after
+# 2000 updates, where at 64 units it fell to a third.
+ACTION_FEATURES = 64
+# The actor's loss adds PRE_TANH_PENALTY · mean(pre-tanh output²): the untrained critic's action gradient
+# drives the outputs into tanh's flat tails within tens of updates, where they stay until the critic is sharp.
+# On that 2s place the greedy place succeeded from update 750–1250 with it, 1250–1750 without (3 draws). At
+# 0.01 it costs under 0.01 of Q anywhere inside ±0.76 of the range.
+PRE_TANH_PENALTY = 0.01
+ARCH_VERSION = 3  # 2: the scene's feature map is flattened, not pooled; 3: the action encoding is 64 wide
 
 
 def _ch(base: int, width: float) -> int:
@@ -154,9 +163,13 @@ class DDPGActor(nn.Module):
             nn.Linear(self.scene.features + self.hand.features, hidden), nn.ReLU(), nn.Linear(hidden, 6)
         )
 
-    def forward(self, hm: torch.Tensor, in_hand: torch.Tensor, holding: torch.Tensor) -> torch.Tensor:
+    def pre_tanh(self, hm: torch.Tensor, in_hand: torch.Tensor, holding: torch.Tensor) -> torch.Tensor:
+        """(B, 3) outputs of the head g selects, before the tanh (the actor's loss penalises their size)."""
         x = torch.cat([self.scene(hm), self.hand(in_hand)], dim=1)
-        return _select(torch.tanh(self.fc(x)).view(-1, 2, 3), holding)
+        return _select(self.fc(x).view(-1, 2, 3), holding)
+
+    def forward(self, hm: torch.Tensor, in_hand: torch.Tensor, holding: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.pre_tanh(hm, in_hand, holding))
 
 
 class DDPGCritic(nn.Module):
@@ -166,7 +179,7 @@ class DDPGCritic(nn.Module):
         super().__init__()
         self.scene = ResNetEncoder(blocks, width, heightmap_size)
         self.hand = HandEncoder(hand_channels, width)
-        feat, hidden = _ch(ACTION_FEATURES, width), _ch(HIDDEN, width)
+        feat, hidden = ACTION_FEATURES, _ch(HIDDEN, width)
         self.action = nn.Sequential(nn.Linear(3, feat), nn.ReLU())
         self.fc = nn.Sequential(
             nn.Linear(self.scene.features + self.hand.features + feat, hidden),
@@ -304,7 +317,9 @@ class DDPGAgent(DDPGPolicy):
         clamp_gradients(self.nets.critic, self.cfg.learner.grad_clamp)
         critic_opt.step()
         with autocast(self.device, self.amp):
-            actor_loss = -self.nets.critic(hm, ih, g, self.nets.actor(hm, ih, g)).float().mean()
+            pre = self.nets.actor.pre_tanh(hm, ih, g).float()
+            q_mu = self.nets.critic(hm, ih, g, torch.tanh(pre)).float()
+        actor_loss = -q_mu.mean() + PRE_TANH_PENALTY * pre.square().mean()
         actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         clamp_gradients(self.nets.actor, self.cfg.learner.grad_clamp)

@@ -1,9 +1,8 @@
 """The DDPG baseline (learner/ddpg.py): network shapes (the paper's ResNet-34 and the compact variant), the
-continuous ↔ grid scaling, the config refusals, and a learning smoke test on real 2s transitions."""
+continuous ↔ grid scaling, the config refusals, and a learning smoke test on real 2s places."""
 
 from __future__ import annotations
 
-import copy
 import json
 
 import numpy as np
@@ -11,6 +10,7 @@ import pytest
 import torch
 from conftest import ROOT, run_cli, tiny_config
 
+from actor.env import expert
 from actor.env.env import make
 from actor.policy import ActorPolicy
 from common.actions import grid_from_config
@@ -111,44 +111,46 @@ def test_dispatch_weights_and_actor_policy():
         actor.chain.load_weights({"actor.nope": np.zeros(1)})
 
 
-def _real_transitions(cfg, steps: int, seed: int) -> list[Transition]:
-    """Real 2s transitions of masked random play (picks and places on objects; some stacks succeed)."""
-    env = make("2s", "xyt", seed=seed)
-    rng, out = np.random.default_rng(seed), []
-    try:
-        obs = env.reset()
-        for _ in range(steps):
-            action = random_actions(obs.heightmap[None], env.grid, rng, cfg.agent)[0]
-            nxt, reward, done, _ = env.step(action)
-            out.append(Transition(obs, action, reward, done, nxt, env.max_steps - env.steps, False))
-            obs = env.reset() if done else nxt
-    finally:
-        env.close()
-    return out
+def _greedy_place_succeeds(agent: DDPGAgent, env, snap: tuple, obs) -> bool:
+    env.restore(snap)
+    return env.step(agent.act(obs).actions[0])[1] > 0
 
 
 @pytest.mark.slow
-def test_learning_smoke_on_real_2s_transitions():
-    """100 updates on a fixed buffer of real 2s transitions: the critic's TD loss falls and the
-    trained actor beats the initial one under the trained critic (Q(s, μ(s)) on held-out real states)."""
+def test_learning_smoke_on_real_2s_places():
+    """The place of a real 2s episode (the expert has picked one cube) as a one-step problem: 400 masked
+    random places executed in pybullet, about one in five on the other cube's top. The initial actor's greedy
+    place fails; trained on those places alone, after 2000 updates the critic's TD loss has halved and the
+    greedy place succeeds (in four seed and layout draws it did from update 250–1250 on). With the critic's
+    action encoding at its old width-scaled 8 units neither held after 2000 updates."""
     cfg = _ddpg("agent.action_mask=objects", "learner.lr=1e-3", "learner.precision=fp32")
     torch.manual_seed(0)
     torch.set_num_threads(1)  # the fixture restores it; several test processes share the cores
-    data = _real_transitions(cfg, 120, seed=3)
-    assert any(t.reward > 0 for t in data)  # some random stacks succeed: there is signal to learn
-    train, held = TransitionBatch.stack(data[:96]), TransitionBatch.stack(data[96:])
-    agent = DDPGAgent(cfg)
-    hm, ih, g = (torch.from_numpy(getattr(held, k)) for k in ("heightmap", "in_hand", "holding"))
-    initial = copy.deepcopy(agent.nets.actor)
-    rng = np.random.default_rng(0)
-    losses = [
-        agent.update(train.index(rng.integers(0, len(train), 16)))["loss_td/critic"] for _ in range(100)
-    ]
-    assert np.mean(losses[-20:]) < 0.75 * np.mean(losses[:20]), (losses[:5], losses[-5:])
-    with torch.no_grad():  # the trained critic judges the initial and the trained actor on held-out states
-        q_initial = agent.nets.critic(hm, ih, g, initial(hm, ih, g)).mean()
-        q_trained = agent.nets.critic(hm, ih, g, agent.nets.actor(hm, ih, g)).mean()
-    assert q_trained > q_initial
+    env, rng = make("2s", "xyt", seed=100), np.random.default_rng(0)
+    try:
+        env.reset()
+        obs, *_ = env.step(expert.pick_action(env, 0))
+        assert obs.holding
+        snap, places = env.snapshot(), []
+        for _ in range(400):
+            env.restore(snap)
+            action = random_actions(obs.heightmap[None], env.grid, rng, cfg.agent)[0]
+            nxt, reward, _, _ = env.step(action)
+            places.append(Transition(obs, action, reward, True, nxt, 0, False))
+        assert 0.1 < np.mean([t.reward > 0 for t in places]) < 0.4
+        data, agent = TransitionBatch.stack(places), DDPGAgent(cfg)
+        assert not _greedy_place_succeeds(agent, env, snap, obs)
+        losses = [
+            agent.update(data.index(rng.integers(0, len(data), 16)))["loss_td/critic"] for _ in range(2000)
+        ]
+        solved = _greedy_place_succeeds(agent, env, snap, obs)
+    finally:
+        env.close()
+    assert solved, "the greedy place still fails after 2000 updates"
+    assert np.mean(losses[-250:]) < 0.5 * np.mean(losses[:250]), (
+        np.mean(losses[:250]),
+        np.mean(losses[-250:]),
+    )
 
 
 @pytest.mark.slow
