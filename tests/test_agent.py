@@ -214,14 +214,16 @@ def test_fcn_update_computes_unread_maps_nowhere_and_matches_the_full_pass(algo)
     full.fcn_partial_maps = False
     batch = make_batch(cfg, 3, np.random.default_rng(7), expert=np.array([True, False, False]))
     batch.action[:, 2] = [1, 4, 7]  # three different θ maps
-    passes = {"fast": 0, "full": 0}
-    for name, agent in (
-        ("fast", fast),
-        ("full", full),
-    ):  # rows through the online U-Net (the target's is a copy)
-        agent.nets.nets[0].unet.register_forward_hook(
-            lambda _m, args, _out, name=name: passes.__setitem__(name, passes[name] + args[0].shape[0])
-        )
+    passes = {"fast": 0, "full": 0}  # rows through each online U-Net (the target nets are other modules)
+
+    def count_rows(name: str):
+        def hook(_module, args, _out) -> None:
+            passes[name] += args[0].shape[0]
+
+        return hook
+
+    for name, agent in {"fast": fast, "full": full}.items():
+        agent.nets.nets[0].unet.register_forward_hook(count_rows(name))
     m_fast, m_full = fast.update(batch), full.update(batch)
     assert passes["full"] == 3 * 8
     assert passes["fast"] == (3 if algo == "dqn" else 8 + 2)  # the expert row × 8 θ under an imitation term
