@@ -16,6 +16,7 @@ import itertools
 import multiprocessing as mp
 import signal
 import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Iterator
@@ -154,12 +155,20 @@ def _results(pool: Any, args: tuple, first: int, workers: int) -> Iterator[Episo
 @contextlib.contextmanager
 def _ctrl_c_held() -> Iterator[None]:
     """Ctrl-C waits until the block is done (a chunk written and counted), so the summary counts exactly what
-    the file holds."""
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    the file holds. A deferring handler, not a signal mask: a SIGINT sent to the process may be taken by any
+    thread that does not block it (the pool's helpers), and Python then runs the handler on the main thread
+    wherever it is. The deferred signal is raised again after the block, under the handler it replaced."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, _frame: caught.append(signum))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        signal.signal(signal.SIGINT, previous)
+        if caught:
+            signal.raise_signal(signal.SIGINT)
 
 
 def generate(

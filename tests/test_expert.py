@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from conftest import ROOT, cli_command
 
 from actor.env import BlockEnv, make
 from actor.env.expert import Deconstruction, expert_episode, separated
-from actor.expert_gen import generate
+from actor.expert_gen import _ctrl_c_held, generate
 from common.config import Config, ExpertConfig
 from common.dataset import read_dataset, scan_dataset
 from common.geometry import projection, rotated_crop
@@ -143,6 +144,29 @@ def test_resume_after_a_killed_run_and_a_torn_file(reference: Path, tmp_path: Pa
     torn.write_bytes(raw[: scan_dataset(reference).chunks[4].offset + 50])
     generate(_cfg(), torn, transitions=40, workers=1, seed=3)
     assert torn.read_bytes() == raw
+
+
+def test_ctrl_c_held_defers_a_sigint_that_lands_on_another_thread() -> None:
+    """A Ctrl-C sent to the process may be taken by any thread that does not block it (the pool's helper
+    threads), and Python then raises KeyboardInterrupt on the main thread wherever it is. Inside the held
+    block it must wait until the block is done (the chunk written and counted), then be raised."""
+    fire = threading.Event()
+    helper = threading.Thread(target=lambda: (fire.wait(), os.kill(os.getpid(), signal.SIGINT)))
+    helper.start()  # started before the block, as the pool's threads are
+    previous = signal.signal(
+        signal.SIGINT, signal.default_int_handler
+    )  # as in a terminal, whoever runs pytest
+    done = []
+    try:
+        with pytest.raises(KeyboardInterrupt), _ctrl_c_held():
+            fire.set()
+            helper.join()
+            for i in range(100_000):  # bytecode boundaries, where Python runs a pending handler
+                done.append(i)
+            done.append("end")
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert done[-1] == "end"
 
 
 def test_ctrl_c_keeps_finished_episodes(tmp_path: Path) -> None:
