@@ -65,8 +65,8 @@ HIDDEN = 256  # units of the fully connected layers (× model.width)
 ACTION_FEATURES = 64
 # The actor's loss adds PRE_TANH_PENALTY · mean(pre-tanh output²): the untrained critic's action gradient
 # drives the outputs into tanh's flat tails within tens of updates, where they stay until the critic is sharp.
-# On that 2s place the greedy place succeeded from update 750–1250 with it, 1250–1750 without (3 draws). At
-# 0.01 it costs under 0.01 of Q anywhere inside ±0.76 of the range.
+# On that 2s place the greedy place succeeded from update 500–1500 on with it (4 draws), 1250–1750 without
+# (3 draws). At 0.01 it costs under 0.01 of Q anywhere inside ±0.76 of the range.
 PRE_TANH_PENALTY = 0.01
 ARCH_VERSION = 3  # 2: the scene's feature map is flattened, not pooled; 3: the action encoding is 64 wide
 

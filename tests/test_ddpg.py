@@ -121,8 +121,8 @@ def test_learning_smoke_on_real_2s_places():
     """The place of a real 2s episode (the expert has picked one cube) as a one-step problem: 400 masked
     random places executed in pybullet, about one in five on the other cube's top. The initial actor's greedy
     place fails; trained on those places alone, after 2000 updates the critic's TD loss has halved and the
-    greedy place succeeds (in four seed and layout draws it did from update 250–1250 on). With the critic's
-    action encoding at its old width-scaled 8 units neither held after 2000 updates (seed 0)."""
+    greedy place succeeds (in four seed and layout draws it did from update 500–1500 on, this one from 1000).
+    With the critic's action encoding at its old width-scaled 8 units neither held after 2000 updates (seed 0)."""
     cfg = _ddpg("agent.action_mask=objects", "learner.lr=1e-3", "learner.precision=fp32")
     torch.manual_seed(0)
     torch.set_num_threads(1)  # the fixture restores it; several test processes share the cores

@@ -153,9 +153,8 @@ def test_ctrl_c_held_defers_a_sigint_that_lands_on_another_thread() -> None:
     fire = threading.Event()
     helper = threading.Thread(target=lambda: (fire.wait(), os.kill(os.getpid(), signal.SIGINT)))
     helper.start()  # started before the block, as the pool's threads are
-    previous = signal.signal(
-        signal.SIGINT, signal.default_int_handler
-    )  # as in a terminal, whoever runs pytest
+    # KeyboardInterrupt on SIGINT as in a terminal, whatever handler the process running pytest has
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     done = []
     try:
         with pytest.raises(KeyboardInterrupt), _ctrl_c_held():
