@@ -22,11 +22,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from actor.policy import ActorPolicy, ArchitectureMismatch
+from actor.policy import ArchitectureMismatch, LearnedPolicy
 from common.config import Config, config_from_dict
 from common.errors import UsageError
+from learner.algorithms import arch_hash
 from learner.checkpoint import describe_net, read_checkpoint, read_header
-from learner.networks import arch_hash
 
 Z95 = 1.959963984540054
 STEP_CAP = "step cap"
@@ -57,7 +57,7 @@ def read_policy_state(path: str | Path) -> tuple[Config, dict[str, torch.Tensor]
     return config_from_dict(ckpt.config), ckpt.agent["nets"], counters
 
 
-def run_episode(policy: ActorPolicy, cfg: Config, episode_seed: int) -> dict[str, Any]:
+def run_episode(policy: LearnedPolicy, cfg: Config, episode_seed: int) -> dict[str, Any]:
     """One greedy construction episode: success, length (steps) and the failure reason (None on success)."""
     from actor.env.env import make
 
@@ -75,9 +75,9 @@ def run_episode(policy: ActorPolicy, cfg: Config, episode_seed: int) -> dict[str
     return {"success": success, "length": steps, "reason": reason}
 
 
-def _policy(cfg: Config, checkpoint: str, threads: int | None) -> ActorPolicy:
+def _policy(cfg: Config, checkpoint: str, threads: int | None) -> LearnedPolicy:
     _, tensors, counters = read_policy_state(checkpoint)
-    policy = ActorPolicy(cfg, threads=threads)
+    policy = LearnedPolicy(cfg, threads=threads)
     policy.load_state(tensors, version=int(counters.get("version", 0)), step=int(counters["step"]))
     return policy
 

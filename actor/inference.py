@@ -7,13 +7,13 @@ SEED RL's split: actors send observations, this process holds the networks and a
 
 - Requests arrive on the queryable ``act/<id>``; the callback only timestamps and enqueues them. A batch
   closes at ``inference.max_batch`` requests or ``inference.max_wait_ms`` after its first request arrived;
-  the batch runs as one greedy-chain forward pass (``learner.agent.Policy.act``, ε = 0) on
+  the batch runs as one greedy-chain forward pass (``learner.agent.QActing.act``, ε = 0) on
   ``inference.device`` in ``learner.precision`` — the local actor's chain and precision, so a remote action
   equals the local one for the same weights and observation. ε stays with the actor.
 - Every reply carries the policy version that chose it and the batch size; Q-maps only when asked.
   A malformed request gets an ``error`` reply (``bad_request``) and costs no other request its answer;
   before the first ``selfplay``-phase weights every request gets ``no_weights`` (actors wait and ask again).
-- Weights come as to an actor, through its ``WeightsClient`` and weights gate (``actor.weights_gate``): the
+- Weights come as to an actor, through its ``WeightsClient`` and weights gate (``actor.weights``): the
   newest broadcast on ``weights`` (RingChannel(1)), ``weights/latest`` until self-play weights are held;
   another run's weights are refused, and a broadcast far ahead of the learner's confirmed version or with
   another run identity is checked with the learner first. A background thread receives, decodes and gates
@@ -36,8 +36,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from actor.policy import ActorPolicy, ArchitectureMismatch
-from actor.service import WEIGHTS_QUERY_TIMEOUT, WeightsClient
+from actor.policy import ArchitectureMismatch, LearnedPolicy
+from actor.weights import WEIGHTS_QUERY_TIMEOUT, WeightsClient
 from common.act_wire import (
     ActRequest,
     decode_act_request,
@@ -148,8 +148,8 @@ class BatchQueue:
         return batch, (time.monotonic() - first.arrived) * 1e3
 
 
-class BatchedPolicy(ActorPolicy):
-    """The actor's greedy chain and weights rule (``actor.policy.ActorPolicy``) on the server's device
+class BatchedPolicy(LearnedPolicy):
+    """The actor's greedy chain and weights rule (``actor.policy.LearnedPolicy``) on the server's device
     (``inference.device``), acting on a batch of requests in one forward pass."""
 
     def __init__(self, cfg: Config, device: str | None = None) -> None:
@@ -169,7 +169,7 @@ class BatchedPolicy(ActorPolicy):
 
 class StagedWeights:
     """What the feed thread's ``WeightsClient`` applies: decoded weights the actor's gate let through
-    (``actor.weights_gate``), held for the serving loop, which loads them between two batches."""
+    (``actor.weights``), held for the serving loop, which loads them between two batches."""
 
     def __init__(self, arch: str) -> None:
         self.arch = arch

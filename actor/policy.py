@@ -24,7 +24,8 @@ from common.config import Config
 from common.errors import Asrse3Error
 from common.transition import Observation
 from common.wire import Weights, decode_weights
-from learner.agent import ActResult, make_policy
+from learner.agent import ActResult
+from learner.algorithms import make_acting
 
 POLICIES = ("learned", "random", "expert")
 
@@ -44,7 +45,7 @@ def epsilon_at(cfg: Config, run_episode: int) -> float:
     return ac.epsilon_start + frac * (ac.epsilon_end - ac.epsilon_start)
 
 
-class ActorPolicy:
+class LearnedPolicy:
     """Greedy chain (ε-greedy) with the newest weights; ``version`` is 0 until weights were applied.
 
     ``threads`` sets torch's intra-op threads for the whole process (None leaves it alone, for tests that
@@ -56,7 +57,7 @@ class ActorPolicy:
         if threads is not None:
             torch.set_num_threads(threads)
         self.cfg = cfg
-        self.chain = make_policy(cfg, device=device)
+        self.chain = make_acting(cfg, device=device)
         self.chain.nets.eval().requires_grad_(False)
         self.version = 0
         self.step = 0
@@ -85,7 +86,7 @@ class ActorPolicy:
     def apply_weights(self, weights: Weights, force: bool = False) -> bool:
         """Apply decoded weights; a version not above the current one is skipped (a late ``weights/latest``
         reply must not roll back weights that arrived by broadcast in the meantime) unless ``force``: the
-        learner's own answer replaces weights that were not its (``actor.weights_gate``)."""
+        learner's own answer replaces weights that were not its (``actor.weights``)."""
         if weights.arch != self.arch:
             raise ArchitectureMismatch(
                 f"weights (version {weights.version}) are for architecture {weights.arch!r}, but this actor's "

@@ -12,7 +12,7 @@
   times; then ``InferenceUnavailable`` is raised and the actor drops the episode — never a wrong action.
   ``no_weights`` replies and "no server alive" are waits, not failures (the run is still starting):
   they are retried every ``WAIT_SECONDS`` until a stop, or until ``start_timeout`` when one is given.
-- ε stays here and draws the same random numbers in the same order as the local ``Policy.act`` (one
+- ε stays here and draws the same random numbers in the same order as the local ``QActing.act`` (one
   uniform for the ε test, then the random action); an explored step asks no server and records the last
   policy version seen.
 """

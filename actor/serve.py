@@ -10,7 +10,7 @@ heuristic (the highest point in the 8×8 window around the pixel, minus the pick
 plus the place offset; the wider window the simulator uses when placing a brick or roof needs the held
 object's kind, which a request does not carry), in 6-DOF the grid's z, φ, ψ. Its Q-values and the
 checkpoint's identity come with it. A malformed request gets an ``error`` reply; nothing it sends can stop
-the server. The greedy chain runs as the local actor's (``learner.agent.Policy``, ``learner.precision``).
+the server. The greedy chain runs as the local actor's (``learner.agent.QActing``, ``learner.precision``).
 
 ``--demo`` starts the server in this process and drives greedy episodes of the checkpoint's task through
 ``common.client.PolicyClient`` like a robot program would (it builds the in-hand image from its own

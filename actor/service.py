@@ -5,7 +5,7 @@
 
 In the actor, *policy* means how actions are chosen, one of ``POLICIES``:
 
-- ``learned``: the greedy chain (ε-greedy) of ``actor.policy.ActorPolicy`` on the newest weights. The
+- ``learned``: the greedy chain (ε-greedy) of ``actor.policy.LearnedPolicy`` on the newest weights. The
   ``WeightsClient`` waits for ``selfplay``-phase weights (asks ``weights/latest`` until the learner answers;
   while the learner is still pretraining it logs that and publishes ``waiting: pretrain`` stats) before the
   first step, then takes the newest broadcast on ``weights`` between env steps: the subscription is a
@@ -18,7 +18,7 @@ In the actor, *policy* means how actions are chosen, one of ``POLICIES``:
 - ``random``: the ε-random branch only (no networks, no weights).
 - ``expert``: deconstruction episodes, whose reversal is sent (``expert`` = true).
 
-Every transition goes through ``common.outbox.TransitionSender`` (sequence numbers, resend until the replay
+Every transition goes through ``actor.outbox.TransitionSender`` (sequence numbers, resend until the replay
 acks on ``acks/<actor>``) tagged with policy version, actor id, incarnation, episode and step t; the last one
 of a self-play episode carries its ``EpisodeOutcome``, from which the replay writes the durable episode
 record. With ``replay.limit_actors`` a self-play actor takes no env step while the replay's ``flow`` says
@@ -41,7 +41,6 @@ import dataclasses
 import json
 import logging
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -49,23 +48,21 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import zenoh
 
-from actor.policy import POLICIES, ActorPolicy, ArchitectureMismatch, epsilon_at
+from actor.outbox import TransitionSender
+from actor.policy import POLICIES, LearnedPolicy, epsilon_at
 from actor.remote import InferenceUnavailable, RemotePolicy
 from actor.schedule import RunEpisodes
-from actor.weights_gate import APPLY, CONFIRM, CONFIRM_SECONDS, REFUSE, WeightsGate
+from actor.weights import WeightsClient
 from common.actions import grid_from_config
 from common.config import Config, ConfigError
 from common.errors import UsageError
 from common.flow import FlowGate
-from common.keys import Keys
-from common.outbox import TransitionSender
 from common.rundir import RunDir
 from common.runtime import RoleRuntime, Service, Stop
 from common.statkeys import ActorStat
 from common.transition import Observation, Transition
-from common.transport import LatestSubscriber, query_once
 from common.viz import Viz
-from common.wire import EpisodeOutcome, WireError
+from common.wire import EpisodeOutcome
 from learner.agent import ActResult, random_actions
 
 if TYPE_CHECKING:
@@ -74,7 +71,6 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 FLUSH_SECONDS = 10.0
-WEIGHTS_QUERY_TIMEOUT = 2.0
 WAIT_LOG_SECONDS = 10.0
 STEP_CAP = "step cap"
 SEND_POLL_SECONDS = 1.0
@@ -115,105 +111,6 @@ class EpisodeResult:
 DROPPED = EpisodeResult(False, 0, 0.0, "dropped: no inference reply")  # sentinel: an episode given up
 
 
-class WeightsClient:
-    """The learned policy's view of the learner's weights (Acme's variable client): ``update`` applies the
-    newest broadcast; ``update(wait=True)`` first asks ``weights/latest`` until weights are held or a stop."""
-
-    def __init__(
-        self, session: zenoh.Session, keys: Keys, learned: ActorPolicy, stop: Stop, name: str
-    ) -> None:
-        self.session, self.keys, self.learned, self.stop, self.name = session, keys, learned, stop, name
-        self.refused = 0
-        self.gate = WeightsGate(keys.run)  # only this run's weights, never far ahead (actor.weights_gate)
-        self._next_confirm = 0.0
-        self._sub = LatestSubscriber(session, keys.weights)
-
-    def _apply(self, data: bytes, answer: bool = False) -> bool:
-        """Apply a weights message the gate lets through; ``answer``: the learner's ``weights/latest`` reply."""
-        try:
-            verdict, force, weights = self.gate.check(data, self.learned.version, answer)
-            if verdict == CONFIRM:
-                return self._confirm()
-            applied = verdict == APPLY and self.learned.apply_weights(weights, force=force)
-        except (WireError, ArchitectureMismatch) as exc:
-            self.refused += 1
-            log.error("actor %s: refused a weights message: %s", self.name, exc)
-            return False
-        if verdict == REFUSE:
-            self.refused += 1
-            log.warning(
-                "actor %s: refused weights of run %r (this run: %r)", self.name, weights.run, self.keys.run
-            )
-        if applied:
-            log.debug(
-                "actor %s: weights v%d (learner step %d)", self.name, self.learned.version, self.learned.step
-            )
-        return applied
-
-    def _confirm(self) -> bool:
-        """A broadcast far ahead or from another run identity: apply the learner's own ``weights/latest``
-        answer instead (at most one query per ``CONFIRM_SECONDS``)."""
-        now = time.monotonic()
-        if now < self._next_confirm:
-            return False
-        self._next_confirm = now + CONFIRM_SECONDS
-        data = query_once(self.session, self.keys.weights_latest, None, WEIGHTS_QUERY_TIMEOUT)
-        return data is not None and self._apply(data, answer=True)
-
-    def update(self, wait: bool = False, report: Callable[[dict[str, Any]], None] | None = None) -> bool:
-        """Apply the newest broadcast if one came; True when the weights changed. ``wait``: first wait for
-        self-play weights, calling ``report`` with the waiting stats every ``WAIT_LOG_SECONDS``."""
-        if wait:
-            self._wait(report)
-        data = self._sub.take()
-        return data is not None and self._apply(data)
-
-    @property
-    def ready(self) -> bool:
-        """Weights of the learner's self-play phase are held: self-play may start."""
-        return self.learned.has_weights and self.learned.phase == "selfplay"
-
-    def _wait(self, report: Callable[[dict[str, Any]], None] | None) -> None:
-        start, last_log = time.monotonic(), -float("inf")
-        while not self.ready and not self.stop.is_set():
-            data = self._sub.take() or query_once(
-                self.session, self.keys.weights_latest, None, WEIGHTS_QUERY_TIMEOUT
-            )
-            if data is not None and self._apply(data) and self.ready:
-                return
-            if time.monotonic() - last_log >= WAIT_LOG_SECONDS:
-                last_log = time.monotonic()
-                self._log_wait(last_log - start, report)
-            self.stop.wait(0.2)
-
-    def _log_wait(self, waited: float, report: Callable[[dict[str, Any]], None] | None) -> None:
-        learned = self.learned
-        if learned.has_weights:
-            log.info(
-                "actor %s: the learner is pretraining (step %d); self-play starts with its first self-play "
-                "weights (waited %.0f s)",
-                self.name,
-                learned.step,
-                waited,
-            )
-        else:
-            log.info("actor %s: waiting for weights for %.0f s", self.name, waited)
-        if report is not None:
-            report(
-                {
-                    ActorStat.WAITING: "pretrain" if learned.has_weights else "weights",
-                    ActorStat.LEARNER_STEP: learned.step,
-                }
-            )
-
-    @property
-    def version(self) -> int:
-        return self.learned.version
-
-    def close(self) -> None:
-        self._sub.close()
-
-
 class ActorService(Service):
     """One actor process: its env, policy, outbox and runtime, opened in the constructor (a failure there
     closes what was opened) and closed when ``run`` returns."""
@@ -242,7 +139,7 @@ class ActorService(Service):
         self.grid = grid_from_config(cfg.env)
         env_seed, self.rng = actor_seeds(cfg.run.seed, self.id, self.incarnation)
         remote = policy == "learned" and cfg.actor.inference == "remote"  # no networks, no weights here
-        learned = ActorPolicy(cfg) if policy == "learned" and not remote else None
+        learned = LearnedPolicy(cfg) if policy == "learned" and not remote else None
         self.dropped = 0  # episodes given up because no inference server answered (docs/inference.md)
         self.runtime = RoleRuntime(cfg, "actor", self.name, stop=stop, session=session)
         rt = self.runtime

@@ -3,7 +3,7 @@
     python bench/broadcast_latency.py [--sizes compact paper] [--repeats 30] [--transports shm tcp]
 
 A publisher (the learner's side: ``encode_weights`` + RELIABLE/BLOCK put on ``weights``) and an actor process
-(``LatestSubscriber`` RingChannel(1) + ``ActorPolicy.apply``: decode, checksum, arch check, load) meet on
+(``LatestSubscriber`` RingChannel(1) + ``LearnedPolicy.apply``: decode, checksum, arch check, load) meet on
 loopback. Per version the actor reports when it took the message and when the weights were in its nets;
 CLOCK_MONOTONIC is system-wide, so the two processes' times compare. The actor polls every millisecond: in
 the real loop a message also waits for the env step in progress (tens of ms), which is not counted here.
@@ -23,7 +23,7 @@ import numpy as np
 from report import print_machine, write_json
 
 from common.config import TransportConfig
-from common.supervisor import free_port
+from common.ops.supervisor import free_port
 
 
 def _transport(shm: bool, listen: str = "", connect: str = "") -> TransportConfig:
@@ -41,13 +41,13 @@ def _overrides(size: str) -> list[str]:
 
 def _actor(size: str, shm: bool, endpoint: str, repeats: int, ready: Event, out: Queue) -> None:
     """The receiving actor: apply every version it sees until the last, report (version, taken, applied)."""
-    from actor.policy import ActorPolicy
+    from actor.policy import LearnedPolicy
     from common.config import load_config
     from common.keys import Keys
     from common.transport import LatestSubscriber, open_session
 
     cfg = load_config(None, _overrides(size))
-    policy = ActorPolicy(cfg)
+    policy = LearnedPolicy(cfg)
     session = open_session(_transport(shm, connect=endpoint))
     sub = LatestSubscriber(session, Keys(cfg.run.name).weights)
     ready.set()
@@ -71,10 +71,10 @@ def bench(size: str, shm: bool, repeats: int, interval: float, dtype: str = "fp3
     from common.keys import Keys
     from common.transport import DataPublisher, open_session
     from common.wire import encode_weights
-    from learner.agent import Policy
+    from learner.agent import QActing
 
     cfg = load_config(None, _overrides(size))
-    learner = Policy(cfg, device="cpu")
+    learner = QActing(cfg, device="cpu")
     tensors = learner.weights()
     if dtype == "fp16":  # half the bytes; the actor's fp32 parameters take the rounded values
         tensors = {k: v.astype(np.float16) if v.dtype == np.float32 else v for k, v in tensors.items()}

@@ -24,7 +24,8 @@ from report import OUT, print_machine, write_json
 
 from common.config import load_config
 from common.transition import Observation, TransitionBatch
-from learner.agent import Agent, make_agent
+from learner.agent import Agent
+from learner.algorithms import make_agent
 from learner.batches import ExpertBatches, gather, load_expert
 from learner.training import configure_torch
 

@@ -3,7 +3,7 @@
     python bench/inference.py [--size paper] [--width 1] [--actors 4] [--seconds 30] [--serve-requests 200]
 
 1. Actors: ``--actors`` processes step the real 2s env with a greedy policy of random weights (episodes run
-   to their step cap) for ``--seconds`` each, first with local inference (``actor.policy.ActorPolicy``, one
+   to their step cap) for ``--seconds`` each, first with local inference (``actor.policy.LearnedPolicy``, one
    torch thread each, as ``asrse3 actor`` runs), then with remote inference (``actor.remote.RemotePolicy``
    asking one ``asrse3 inference`` process). Reports env steps/s of all actors together for both, the
    remote/local ratio, the server's batching factor (requests per forward pass) and the actors' request →
@@ -32,7 +32,7 @@ import numpy as np
 from report import print_machine, write_json
 
 from common.config import TransportConfig, load_config
-from common.supervisor import free_port
+from common.ops.supervisor import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "bench-inference"
@@ -66,9 +66,9 @@ def _actor(sets: list[str], mode: str, weights: bytes, ident: int, seconds: floa
     env = make("2s", cfg.env.action_space, seed=ident, config=cfg.env)
     session = remote = None
     if mode == "local":
-        from actor.policy import ActorPolicy
+        from actor.policy import LearnedPolicy
 
-        policy = ActorPolicy(cfg)
+        policy = LearnedPolicy(cfg)
         policy.apply(weights)
         choose = lambda obs: policy.act(obs).actions[0]  # noqa: E731
     else:
@@ -122,10 +122,10 @@ def _weights(cfg) -> bytes:  # noqa: ANN001
     import torch
 
     from common.wire import encode_weights
-    from learner.agent import Policy
+    from learner.agent import QActing
 
     torch.manual_seed(0)
-    policy = Policy(cfg, device="cpu")
+    policy = QActing(cfg, device="cpu")
     return encode_weights(1, 0, policy.arch, policy.weights())
 
 

@@ -31,7 +31,7 @@ from report import print_machine, write_json
 
 from common.config import SecurityConfig, TransportConfig, load_config
 from common.keys import Keys
-from common.supervisor import free_port
+from common.ops.supervisor import free_port
 
 RUN = "bench-secure"
 EPISODE = 5
@@ -61,7 +61,7 @@ def _episode(rng: np.random.Generator) -> list:
 
 
 def _publisher(profile: dict, ident: int, go, stop, out) -> None:  # noqa: ANN001 - mp events and queue
-    from common.outbox import TransitionSender
+    from actor.outbox import TransitionSender
     from common.transport import open_session
 
     session = open_session(_transport(profile, f"actor-{ident}"))
@@ -186,10 +186,10 @@ def _ingest(profile: dict, session, publishers: int, seconds: float) -> float:  
 def _broadcast(profile: dict, session, repeats: int) -> list[float]:  # noqa: ANN001
     from common.transport import DataPublisher
     from common.wire import encode_weights
-    from learner.agent import Policy
+    from learner.agent import QActing
 
     cfg = load_config(None, ["learner.device=cpu", f"run.name={RUN}"])
-    policy = Policy(cfg, device="cpu")
+    policy = QActing(cfg, device="cpu")
     data = [encode_weights(v, v, policy.arch, policy.weights()) for v in range(1, repeats + 1)]
     print(f"weights message: {len(data[0]) / 1e6:.2f} MB", flush=True)
     ctx = mp.get_context("spawn")

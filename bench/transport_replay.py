@@ -29,13 +29,14 @@ import yaml
 import zenoh
 from report import OUT, print_machine, write_json
 
+from actor.outbox import TransitionSender
 from common.config import TransportConfig, load_config
 from common.keys import Keys
-from common.outbox import TransitionSender
-from common.supervisor import free_port
+from common.ops.supervisor import free_port
 from common.transition import Observation, Transition
-from common.transport import QueueSubscriber, open_session, request_batch
+from common.transport import QueueSubscriber, open_session
 from common.wire import BatchMessage, WireSpec, decode_stats, encode_transition
+from learner.batches import request_batch
 from replay.storage import ReplayStorage
 
 SPEC = WireSpec.from_config(load_config(None))

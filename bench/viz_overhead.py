@@ -2,7 +2,7 @@
 
     python bench/viz_overhead.py [--task 2s] [--steps 200] [--width 0.25] [--every 10] [--learner-steps 20]
 
-Actor: the actor loop in one process on one torch thread (``ActorPolicy.act`` → ``env.step``, random-init
+Actor: the actor loop in one process on one torch thread (``LearnedPolicy.act`` → ``env.step``, random-init
 weights, ε = 0, fresh episodes as they end), first with logging off, then with the Rerun logging of
 ``common.viz`` at ``viz.every`` = N (all steps of every N-th episode, each episode's outcome) and the metrics
 recorder fed each episode's stats (in a real run it lives in the supervisor, so this overstates the actor's
@@ -35,9 +35,9 @@ from common.rundir import RunDir
 
 def actor_mode(cfg: Config, steps: int, every: int, out: Path | None, seed: int) -> dict:
     from actor.env.env import make
-    from actor.policy import ActorPolicy
+    from actor.policy import LearnedPolicy
     from common.actions import grid_from_config
-    from common.metrics import MetricsRecorder
+    from common.ops.metrics import MetricsRecorder
     from common.viz import Viz
 
     on = out is not None
@@ -45,7 +45,7 @@ def actor_mode(cfg: Config, steps: int, every: int, out: Path | None, seed: int)
     viz = Viz(viz_cfg, cfg.run.name, "actor", 0, grid=grid_from_config(cfg.env))
     recorder = MetricsRecorder(RunDir(out).metrics) if on else None
     torch.manual_seed(seed)  # the same weights, hence the same episodes, in every mode
-    policy = ActorPolicy(cfg)
+    policy = LearnedPolicy(cfg)
     policy.load_state(policy.chain.weights(), version=1)
     env = make(cfg.env.task, cfg.env.action_space, seed=seed, config=cfg.env)
     times = np.zeros((steps, 3))
@@ -98,7 +98,7 @@ def learner_mode(cfg: Config, steps: int, out: Path | None, seed: int) -> dict:
     from train_step import synthetic_batch
 
     from common.actions import grid_from_config
-    from common.metrics import MetricsRecorder
+    from common.ops.metrics import MetricsRecorder
     from common.viz import Viz
     from learner.agent import Agent
 

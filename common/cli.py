@@ -33,15 +33,15 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "pretrain": ("learner.cli:pretrain_main", "pretrain on an expert dataset in one process"),
     "learner": ("learner.cli:learner_main", "run the learner service"),
     "replay": ("replay.cli:replay_main", "run the replay service"),
-    "router": ("common.transport:router_main", "run a Zenoh router in-process"),
-    "certs": ("common.certs:certs_main", "make the CA, certificates and passwords of the secure profile"),
+    "router": ("common.ops.router:router_main", "run a Zenoh router in-process"),
+    "certs": ("common.ops.certs:certs_main", "make the CA, certificates and passwords of the secure profile"),
     "inference": ("actor.inference:inference_main", "serve batched greedy actions to remote actors"),
     "serve": ("actor.serve:serve_main", "serve a trained checkpoint's policy to a robot client"),
-    "train": ("common.supervisor:train_main", "run replay, learner and actors on this host"),
-    "status": ("common.status:status_main", "print the live picture of a run"),
-    "metrics": ("common.metrics:metrics_main", "record a run's stats as TensorBoard files and CSV"),
-    "plot": ("common.plot:plot_main", "PNG plots of run folders (several overlay)"),
-    "experiment": ("common.experiment:experiment_main", "run one of the paper's experiments"),
+    "train": ("common.ops.supervisor:train_main", "run replay, learner and actors on this host"),
+    "status": ("common.ops.status:status_main", "print the live picture of a run"),
+    "metrics": ("common.ops.metrics:metrics_main", "record a run's stats as TensorBoard files and CSV"),
+    "plot": ("common.ops.plot:plot_main", "PNG plots of run folders (several overlay)"),
+    "experiment": ("common.ops.experiment:experiment_main", "run one of the paper's experiments"),
 }
 
 # Each supervised role's check of the effective config, run by ``asrse3 train`` before it starts any role:

@@ -1,4 +1,4 @@
-"""Zenoh session helpers every role uses, and ``asrse3 router`` (docs/design.md §1, §3).
+"""Zenoh session helpers every role uses (docs/design.md §1, §3); ``asrse3 router`` is ``common.ops.router``.
 
 - ``open_session(transport_cfg)`` opens a session in ``peer``, ``client`` or ``router`` mode with multicast
   scouting off and explicit endpoints. Peers on one host listen on ``tcp/127.0.0.1:0`` (a free loopback
@@ -12,16 +12,12 @@
 - ``LatestSubscriber``: keeps only the newest sample (RingChannel(1)), for weights.
 - ``query_once(session, key, payload, timeout)``: one ``get``, the first ok reply's bytes (error replies, such
   as zenoh's own ``Timeout``, are no answer: None).
-- ``request_batch(session, keys, spec, batch_size, phase, timeout)``: ask the replay's ``sample`` queryable;
-  returns a ``wire.BatchMessage``, a ``wire.Retry`` (replay not ready, rate limited) or None (no reply).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
-import os
 import queue
 import random
 import socket
@@ -32,17 +28,14 @@ from typing import Any
 
 import zenoh
 
-from common.cli import command
 from common.errors import TransportError
 from common.keys import Keys
 from common.security import apply_client_security
-from common.wire import BatchMessage, Retry, WireSpec, decode_sample_reply, encode_sample_request
 
 log = logging.getLogger(__name__)
 
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 ROUTER_DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
-ROUTER_CLOSE_SECONDS = 5.0  # SIGTERM to exit stays under this plus the 0.5 s stop poll
 
 
 def zenoh_config(transport_cfg: Any) -> zenoh.Config:
@@ -241,14 +234,6 @@ def query_once(session: zenoh.Session, key: str, payload: bytes | None, timeout:
     return None
 
 
-def request_batch(
-    session: zenoh.Session, keys: Keys, spec: WireSpec, batch_size: int, phase: str, timeout: float = 5.0
-) -> BatchMessage | Retry | None:
-    """Ask the replay for one batch; None when the replay did not answer within ``timeout``."""
-    data = query_once(session, keys.sample, encode_sample_request(batch_size, phase), timeout)
-    return None if data is None else decode_sample_reply(data, spec)
-
-
 def declare_alive(session: zenoh.Session, keys: Keys, role: str, ident: str | int) -> zenoh.LivelinessToken:
     """The liveliness token ``alive/<role>/<id>``; it vanishes when the process (session) dies."""
     return session.liveliness().declare_token(keys.alive(role, ident))
@@ -283,58 +268,3 @@ def close_within(session: zenoh.Session, seconds: float) -> bool:
         return True
     _STALLED.set()
     return False
-
-
-def _open_router_file(path: str) -> zenoh.Session:
-    try:
-        return zenoh.open(zenoh.Config.from_file(path))
-    except zenoh.ZError as exc:
-        raise TransportError(f"cannot start a router from the Zenoh config {path}: {exc}") from exc
-
-
-@command("asrse3 router")
-def router_main(argv: list[str] | None = None) -> int:
-    """``asrse3 router --listen tcp/0.0.0.0:7447 [--connect E ...]``: a Zenoh router in this process."""
-    from common.config import TransportConfig
-    from common.runtime import Stop, install_stop_signals, setup_logging
-
-    parser = argparse.ArgumentParser(prog="asrse3 router", description="run a Zenoh router in-process")
-    parser.add_argument(
-        "--listen", action="append", default=[], help=f"endpoint (default {ROUTER_DEFAULT_LISTEN})"
-    )
-    parser.add_argument("--connect", action="append", default=[], help="another router's endpoint")
-    parser.add_argument("--no-shm", action="store_true", help="turn shared memory off")
-    parser.add_argument(
-        "--zenoh-config",
-        metavar="FILE",
-        help="a Zenoh json5 config instead of the options above, e.g. the secure router's router.json5 "
-        "from `asrse3 certs` (docs/security.md)",
-    )
-    args = parser.parse_args(argv)
-    tcfg = TransportConfig(
-        mode="router",
-        listen=args.listen or [ROUTER_DEFAULT_LISTEN],
-        connect=args.connect,
-        shared_memory=not args.no_shm,
-    )
-    setup_logging()
-    stop = install_stop_signals(Stop())
-    session = _open_router_file(args.zenoh_config) if args.zenoh_config else open_session(tcfg)
-    where = f"as configured in {args.zenoh_config}" if args.zenoh_config else ", ".join(tcfg.listen)
-    log.info("zenoh router %s listening on %s", session.zid(), where)
-    while not stop.wait(0.5):
-        pass
-    code = stop.outcome.exit_code
-    if not close_within(session, ROUTER_CLOSE_SECONDS):
-        # A router holds no state, so leaving without the close loses nothing; the normal interpreter exit
-        # would drop the session again and block on the same lock.
-        log.warning(
-            "zenoh router: the session did not close within %.0f s (zenoh's close stalls while clients still "
-            "send through the router); exiting without it (%s)",
-            ROUTER_CLOSE_SECONDS,
-            stop.reason,
-        )
-        logging.shutdown()
-        os._exit(code)
-    log.info("zenoh router stopped (%s)", stop.reason)
-    return code

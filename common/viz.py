@@ -14,7 +14,7 @@ Entities: ``actor/<id>/heightmap``, ``actor/<id>/in_hand``, ``actor/<id>/q1`` (t
 viridis, with a colour bar whose ends are labelled with the map's min and max, and the chosen pixel as a
 labelled point), ``actor/<id>/levels`` (the q2..q5 bar charts over each level's values in degrees or cm,
 the chosen bin in red, one label per chart), ``actor/<id>/episode/{success,length}``, ``learner/loss/*``,
-``learner/td_error``, ``actors/success_rate``, ``actors/episode_length`` (from ``common.metrics``).
+``learner/td_error``, ``actors/success_rate``, ``actors/episode_length`` (from ``common.ops.metrics``).
 """
 
 from __future__ import annotations

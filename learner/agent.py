@@ -1,6 +1,6 @@
 """The ASRSE3 / FCN agent: batched greedy chain with ε-exploration (acting) and the training update.
 
-Acting (``Policy``, ``greedy_chain``) needs only the networks and encoders, so an actor imports this module
+Acting (``QActing``, ``greedy_chain``) needs only the networks and encoders, so an actor imports this module
 without the training service. ``Agent`` adds target networks, targets, losses and optimisers:
 
     agent = Agent(cfg)
@@ -28,7 +28,7 @@ from common.transition import Observation, TransitionBatch, in_hand_channels
 from learner.batches import batch_arrays
 from learner.encoders import LevelEncoder
 from learner.losses import bootstrap, huber_td, imitation_loss, imitation_weight, one_step_targets
-from learner.networks import QNetworks, arch_hash, build_networks
+from learner.networks import QNetworks, build_networks, qnet_arch
 from learner.optim import autocast, clamp_gradients, make_optimizers, resolve_device, resolve_precision
 
 
@@ -216,12 +216,50 @@ class ActingBase:
         self.amp = resolve_precision(precision or cfg.learner.precision, self.device)
 
 
-class Policy(ActingBase):
+class Checkpointed:
+    """The checkpoint layout every trainable agent shares (arch, step, nets, target, optimizers): a mixin over
+    an agent's ``arch``, ``step``, ``nets``, ``target`` and ``optimizers``."""
+
+    arch: str
+    step: int
+    nets: torch.nn.Module
+    target: torch.nn.Module
+    optimizers: list[torch.optim.Optimizer]
+
+    def state_dict(self) -> dict:
+        """Networks, targets, optimisers and the step counter (for checkpoints); like torch's, the tensors share
+        storage with the live ones, so serialise (or copy) before training on."""
+        return {
+            "arch": self.arch,
+            "step": self.step,
+            "nets": self.nets.state_dict(),
+            "target": self.target.state_dict(),
+            "optimizers": [opt.state_dict() for opt in self.optimizers],
+        }
+
+    def load_state_dict(self, state: Mapping) -> None:
+        """Restore a ``state_dict``; refuses one of another architecture."""
+        if state.get("arch") != self.arch:
+            raise ValueError(
+                f"checkpoint arch {state.get('arch')!r} does not match this agent's {self.arch!r}"
+            )
+        if len(state["optimizers"]) != len(self.optimizers):
+            raise ValueError(
+                f"checkpoint has {len(state['optimizers'])} optimizers, expected {len(self.optimizers)}"
+            )
+        self.nets.load_state_dict(state["nets"])
+        self.target.load_state_dict(state["target"])
+        for opt, s in zip(self.optimizers, state["optimizers"], strict=True):
+            opt.load_state_dict(copy.deepcopy(s))  # torch would alias same-device moment tensors
+        self.step = int(state["step"])
+
+
+class QActing(ActingBase):
     """Networks + greedy chain: what an actor needs to act (``act``) and to take new weights."""
 
     def __init__(self, cfg: Config, device: str | None = None, precision: str | None = None) -> None:
         super().__init__(cfg, device, precision)
-        self.arch = arch_hash(cfg)
+        self.arch = qnet_arch(cfg)
         self.nets = build_networks(cfg).to(self.device)
         if self.device.type == "cpu":
             self.nets.use_channels_last()  # faster on CPU in fp32 and bf16 alike (measured 1.3-1.7× on q1)
@@ -298,8 +336,8 @@ class Policy(ActingBase):
         self.nets.load_state_dict(fitted_state(self.nets.state_dict(), tensors, "the networks"))
 
 
-class Agent(Policy):
-    """Policy + target networks, TD/imitation losses and Adam per network (docs/method.md §3, §5)."""
+class Agent(Checkpointed, QActing):
+    """QActing + target networks, TD/imitation losses and Adam per network (docs/method.md §3, §5)."""
 
     def __init__(self, cfg: Config, device: str | None = None, precision: str | None = None) -> None:
         super().__init__(cfg, device, precision)
@@ -412,48 +450,3 @@ class Agent(Policy):
         out["step"] = float(self.step)
         out["expert_fraction"] = float(batch.expert.mean())
         return out
-
-    def state_dict(self) -> dict:
-        """Networks, targets, optimisers and the step counter (for checkpoints); like torch's, the tensors share
-        storage with the live ones, so serialise (or copy) before training on."""
-        return {
-            "arch": self.arch,
-            "step": self.step,
-            "nets": self.nets.state_dict(),
-            "target": self.target.state_dict(),
-            "optimizers": [opt.state_dict() for opt in self.optimizers],
-        }
-
-    def load_state_dict(self, state: Mapping) -> None:
-        """Restore a ``state_dict``; refuses one of another architecture."""
-        if state.get("arch") != self.arch:
-            raise ValueError(
-                f"checkpoint arch {state.get('arch')!r} does not match this agent's {self.arch!r}"
-            )
-        if len(state["optimizers"]) != len(self.optimizers):
-            raise ValueError(
-                f"checkpoint has {len(state['optimizers'])} optimizers, expected {len(self.optimizers)}"
-            )
-        self.nets.load_state_dict(state["nets"])
-        self.target.load_state_dict(state["target"])
-        for opt, s in zip(self.optimizers, state["optimizers"], strict=True):
-            opt.load_state_dict(copy.deepcopy(s))  # torch would alias same-device moment tensors
-        self.step = int(state["step"])
-
-
-def make_policy(cfg: Config, device: str | None = None, precision: str | None = None) -> Policy:
-    """The acting networks of ``agent.algorithm``: the greedy chain, or DDPG's actor (learner/ddpg.py)."""
-    if cfg.agent.algorithm == "ddpg":
-        from learner.ddpg import DDPGPolicy  # imports this module
-
-        return DDPGPolicy(cfg, device, precision)  # type: ignore[return-value]
-    return Policy(cfg, device, precision)
-
-
-def make_agent(cfg: Config, device: str | None = None, precision: str | None = None) -> Agent:
-    """The trainable agent of ``agent.algorithm``: the Q learners, or DDPG (learner/ddpg.py)."""
-    if cfg.agent.algorithm == "ddpg":
-        from learner.ddpg import DDPGAgent  # imports this module
-
-        return DDPGAgent(cfg, device, precision)  # type: ignore[return-value]
-    return Agent(cfg, device, precision)

@@ -8,6 +8,8 @@
   answers *retry* (not enough data yet, or its samples-per-insert limiter), the thread waits as told.
 - ``Prefetcher``: runs ``produce(k)`` for k = start, start+1, … on one thread into a bounded queue; ``get``
   hands the batches out in order.
+- ``request_batch``: one ask of the replay's ``sample`` queryable: a ``wire.BatchMessage``, a ``wire.Retry``
+  (replay not ready, rate limited) or None (no reply).
 - ``batch_arrays``: a batch checked against the run's schema (names, shapes) and cast to its dtypes
   (float32 images): the arrays the learner turns into its input tensors.
 """
@@ -20,7 +22,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 
@@ -28,8 +30,8 @@ from common.dataset import header_spec, iter_dataset, scan_dataset
 from common.keys import Keys
 from common.schema import TransitionSchema, half_if_close
 from common.transition import TransitionBatch
-from common.transport import request_batch
-from common.wire import BatchMessage, Retry, WireError, WireSpec
+from common.transport import query_once
+from common.wire import BatchMessage, Retry, WireError, WireSpec, decode_sample_reply, encode_sample_request
 
 log = logging.getLogger(__name__)
 
@@ -148,6 +150,14 @@ class ExpertBatches:
 
     def prefetch(self, start: int, depth: int) -> Prefetcher[TransitionBatch]:
         return Prefetcher(self.batch, start, depth, "expert-batches")
+
+
+def request_batch(
+    session: Any, keys: Keys, spec: WireSpec, batch_size: int, phase: str, timeout: float = 5.0
+) -> BatchMessage | Retry | None:
+    """Ask the replay for one batch; None when the replay did not answer within ``timeout``."""
+    data = query_once(session, keys.sample, encode_sample_request(batch_size, phase), timeout)
+    return None if data is None else decode_sample_reply(data, spec)
 
 
 class ReplayBatches:

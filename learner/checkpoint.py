@@ -3,7 +3,7 @@
 Layout (integers little-endian; the preamble is ``common.framing.Preamble``, shared with the expert dataset):
 
     file    = MAGIC (8 bytes) · u32 format version · u32 header length · u32 crc32(header) · header · payload
-    header  = msgpack map: arch (learner.networks.arch_hash), net (what the hash covers, for messages),
+    header  = msgpack map: arch (learner.algorithms.arch_hash), net (what the hash covers, for messages),
               config (the run config as a dict), counters (step, version, …), extra, payload length and crc32
     payload = torch.save({"agent": Agent.state_dict(), "rng": {"torch": …, "cuda": […]}})
 
@@ -27,7 +27,8 @@ import torch
 from common.config import Config
 from common.errors import Asrse3Error
 from common.framing import FramingError, Preamble, replace_file, require_file
-from learner.networks import arch_hash, net_spec
+from learner.algorithms import arch_hash
+from learner.networks import net_spec
 
 MAGIC = b"ASRSE3CK"
 FORMAT_VERSION = 1

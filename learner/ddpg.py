@@ -7,7 +7,7 @@ concatenated, then ReLU FC layers to two values (pick, place), g selecting. ``mo
 paper's ResNet-34 (3, 4, 6, 3 basic blocks, 64…512 channels), ``compact`` one block a stage (tests, CPU
 runs); ``model.width`` scales every channel count. Like the project's other nets: no batch norm.
 
-Acting (``DDPGPolicy``, what an actor imports) scales the action to the workspace: x, y to the pixel grid,
+Acting (``DDPGActing``, what an actor imports) scales the action to the workspace: x, y to the pixel grid,
 θ to the grid's range [0, π − π/n]. The env and the wire take grid indices, so the executed and stored
 action is the nearest pixel and the nearest θ bin. The DDPG preset's grid has 180 θ bins (1°), so neither
 loses anything the gripper could use: the pixel is the paper's 3.3 mm accuracy bound, and the nearest
@@ -43,7 +43,7 @@ from common.transition import Observation, TransitionBatch, in_hand_channels
 from learner.agent import (
     ActingBase,
     ActResult,
-    Agent,
+    Checkpointed,
     check_weights_arch,
     fitted_state,
     random_actions,
@@ -235,7 +235,7 @@ def snap_to_mask(action: np.ndarray, allowed: np.ndarray) -> np.ndarray:
     return out
 
 
-class DDPGPolicy(ActingBase):
+class DDPGActing(ActingBase):
     """DDPG's acting side: the actor network, the scaling to the grid, noise, ε and the mask."""
 
     def __init__(self, cfg: Config, device: str | None = None, precision: str | None = None) -> None:
@@ -283,8 +283,8 @@ class DDPGPolicy(ActingBase):
         self.nets.actor.load_state_dict(state)
 
 
-class DDPGAgent(DDPGPolicy):
-    """DDPGPolicy + target networks, the critic and actor losses and one Adam each."""
+class DDPGAgent(Checkpointed, DDPGActing):
+    """DDPGActing + target networks, the critic and actor losses and one Adam each."""
 
     def __init__(self, cfg: Config, device: str | None = None, precision: str | None = None) -> None:
         super().__init__(cfg, device, precision)
@@ -346,7 +346,3 @@ class DDPGAgent(DDPGPolicy):
         names = ["loss", "loss_td/critic", "loss_actor", "q_pred/critic", "target/critic", "td_error"]
         out = dict(zip(names, values, strict=True))
         return out | {"step": float(self.step), "expert_fraction": float(batch.expert.mean())}
-
-    # the checkpoint layout (arch, step, nets, target, optimizers) is the Q agent's, kept in one place
-    state_dict = Agent.state_dict
-    load_state_dict = Agent.load_state_dict

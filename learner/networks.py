@@ -1,7 +1,7 @@
 """The Q networks of docs/method.md §2: the q1 residual U-Net with in-hand fusion, the q2..q5 heads, the FCN baseline.
 
 Importable by the actor without the training service (docs/design.md §2). ``build_networks(cfg)`` is the factory;
-``arch_hash(cfg)`` names the architecture in the weights wire format so an actor can refuse foreign weights.
+``qnet_arch(cfg)`` names the Q networks' architecture in the weights wire format so an actor can refuse foreign weights.
 
 Reference ("paper") sizes reproduce the authors' parameter counts exactly: q1 9,861,506 (C_h = 1) /
 9,862,658 (C_h = 3), q2 of x-y-θ 33,942,096. ``compact`` heads pool globally instead of flattening (< 1 M
@@ -28,7 +28,7 @@ ARCH_VERSION = 1  # bump when a change below alters the weights' meaning
 
 @dataclass(frozen=True)
 class NetSpec:
-    """Everything that determines the networks' parameter layout (hashed by ``arch_hash``)."""
+    """Everything that determines the networks' parameter layout (hashed by ``qnet_arch``)."""
 
     architecture: str  # "asrse3" or "fcn"
     action_space: str  # "xyt" or "6dof"
@@ -69,12 +69,9 @@ def net_spec(cfg: Config) -> NetSpec:
     )
 
 
-def arch_hash(cfg: Config) -> str:
-    """A stable 16-hex-digit hash of the network config (architecture, size, width, action space, C_h)."""
-    if cfg.agent.algorithm == "ddpg":
-        from learner.ddpg import ddpg_arch  # the DDPG baseline has its own networks
-
-        return ddpg_arch(cfg)
+def qnet_arch(cfg: Config) -> str:
+    """A stable 16-hex-digit hash of the Q networks' config (architecture, size, width, action space, C_h);
+    ``learner.algorithms.arch_hash`` is the hash of whichever algorithm ``cfg`` runs."""
     blob = json.dumps(asdict(net_spec(cfg)), sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
 

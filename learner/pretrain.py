@@ -19,7 +19,8 @@ from common.dataset import DatasetError
 from common.errors import UsageError
 from common.progress import Progress
 from common.transition import TransitionBatch
-from learner.agent import Agent, make_agent
+from learner.agent import Agent
+from learner.algorithms import make_agent
 from learner.batches import ExpertBatches, Prefetcher, load_expert
 from learner.checkpoint import CheckpointError, load_checkpoint, restore_rng, save_checkpoint
 from learner.training import Trainer, configure_torch

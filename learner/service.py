@@ -44,7 +44,7 @@ from common.statkeys import LearnerStat
 from common.transport import DataPublisher, QueueQueryable
 from common.viz import Viz
 from common.wire import SELFPLAY_TABLE, BatchMessage, WireSpec, encode_weights
-from learner.agent import make_agent
+from learner.algorithms import make_agent
 from learner.batches import Prefetcher, ReplayBatches
 from learner.checkpoint import load_checkpoint, restore_rng, save_checkpoint
 from learner.training import Trainer, configure_torch

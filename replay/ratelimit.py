@@ -29,8 +29,7 @@ import math
 from dataclasses import dataclass
 
 from common.config import ReplayConfig
-
-HOLD, GO = "hold", "go"
+from common.flow import GO, HOLD
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from common.config import Config, load_config
-from common.supervisor import free_port
+from common.ops.supervisor import free_port
 from common.transition import Observation, Transition, TransitionBatch, in_hand_channels
 from common.wire import WireSpec
 

@@ -13,7 +13,7 @@ from conftest import tiny_config
 from actor.env.env import make
 from common.masks import object_pixels
 from common.transition import Observation
-from learner.agent import Policy, mask_q, random_actions
+from learner.agent import QActing, mask_q, random_actions
 
 pytestmark = pytest.mark.usefixtures("keep_torch_threads")
 
@@ -82,8 +82,8 @@ def test_masked_greedy_and_random_actions_land_above_objects(architecture):
     off = 0
     for init in range(4):  # several random networks: each masked one must obey, some unmasked one must not
         torch.manual_seed(init)
-        policy = Policy(cfg)
-        free = Policy(tiny_config(f"model.architecture={architecture}"))
+        policy = QActing(cfg)
+        free = QActing(tiny_config(f"model.architecture={architecture}"))
         free.nets.load_state_dict(policy.nets.state_dict())
         greedy, unmasked = policy.act(obs).actions, free.act(obs).actions
         explored = policy.act(obs, epsilon=1.0, rng=rng)
@@ -98,7 +98,7 @@ def test_masked_greedy_and_random_actions_land_above_objects(architecture):
 def test_masked_targets_ignore_floor_pixels():
     """The bootstrap max over s' ranges over the allowed actions only: a huge Q on the floor does not count."""
     cfg = tiny_config("agent.action_mask=objects", "agent.target=1step")
-    policy = Policy(cfg)
+    policy = QActing(cfg)
     obs = _scenes("2s", 1, 5)[0]
     mask = policy._mask(obs.heightmap[None])
     assert mask is not None and 0 < int(mask.sum()) < 90 * 90

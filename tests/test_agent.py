@@ -10,7 +10,7 @@ from conftest import block_scene, tiny_config
 from common import geometry as G
 from common.actions import grid_from_config
 from common.transition import Observation, TransitionBatch
-from learner.agent import Agent, Policy, evaluate_chain, greedy_chain, select_head
+from learner.agent import Agent, QActing, evaluate_chain, greedy_chain, select_head
 
 
 def make_cfg(*overrides):
@@ -49,7 +49,7 @@ def test_greedy_chain_is_argmax_at_every_level_vs_numpy_brute_force(space):
     """Each level's choice maximises that level's Q, evaluated independently with the numpy encoders."""
     torch.manual_seed(0)
     cfg = make_cfg(f"env.action_space={space}")
-    policy = Policy(cfg)
+    policy = QActing(cfg)
     rng = np.random.default_rng(0)
     batch = make_batch(cfg, 4, rng)
     batch.holding[:] = [False, True, False, True]
@@ -87,7 +87,7 @@ def test_greedy_chain_is_argmax_at_every_level_vs_numpy_brute_force(space):
 def test_fcn_act_decodes_theta_major_index():
     torch.manual_seed(0)
     cfg = make_cfg("model.architecture=fcn")
-    policy = Policy(cfg)
+    policy = QActing(cfg)
     batch = make_batch(cfg, 2, np.random.default_rng(1))
     res = policy.act(obs_of(batch))
     assert res.q_values[0].shape == (2, 8, 90, 90)
@@ -99,7 +99,7 @@ def test_fcn_act_decodes_theta_major_index():
 def test_epsilon_exploration():
     torch.manual_seed(0)
     cfg = make_cfg("env.action_space=6dof")
-    policy = Policy(cfg)
+    policy = QActing(cfg)
     rng = np.random.default_rng(2)
     batch = make_batch(cfg, 24, rng)
     res = policy.act(obs_of(batch), epsilon=1.0, rng=rng)
@@ -298,7 +298,7 @@ def test_weights_round_trip_and_arch_refusal():
     agent.update(make_batch(cfg, 2, np.random.default_rng(9)))
     weights = agent.weights()
     assert all(isinstance(v, np.ndarray) and v.dtype == np.float32 for v in weights.values())
-    policy = Policy(cfg, precision="bf16")  # the actor's CPU path: bf16 autocast, channels-last
+    policy = QActing(cfg, precision="bf16")  # the actor's CPU path: bf16 autocast, channels-last
     policy.load_weights(weights, arch=agent.arch)
     batch = make_batch(cfg, 3, np.random.default_rng(10))
     res = policy.act(obs_of(batch))
@@ -342,7 +342,7 @@ def test_bad_batch_is_rejected_with_field_name():
 def test_select_head_and_greedy_agree_with_evaluate():
     torch.manual_seed(0)
     cfg = make_cfg("env.action_space=6dof")
-    policy = Policy(cfg)
+    policy = QActing(cfg)
     batch = make_batch(cfg, 3, np.random.default_rng(13))
     hm, ih, g = (torch.from_numpy(x) for x in (batch.heightmap, batch.in_hand, batch.holding))
     with torch.no_grad():

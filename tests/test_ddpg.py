@@ -12,15 +12,16 @@ from conftest import ROOT, run_cli, tiny_config
 
 from actor.env import expert
 from actor.env.env import make
-from actor.policy import ActorPolicy
+from actor.policy import LearnedPolicy
 from common.actions import grid_from_config
 from common.config import ConfigError, load_config
 from common.episodes import read_episodes
 from common.masks import object_pixels
 from common.transition import Transition, TransitionBatch
-from learner.agent import make_agent, random_actions
-from learner.ddpg import BasicBlock, DDPGAgent, DDPGNets, DDPGPolicy, snap_to_mask, to_grid, to_unit
-from learner.networks import arch_hash, parameter_count
+from learner.agent import random_actions
+from learner.algorithms import arch_hash, make_agent
+from learner.ddpg import BasicBlock, DDPGActing, DDPGAgent, DDPGNets, snap_to_mask, to_grid, to_unit
+from learner.networks import parameter_count
 
 pytestmark = pytest.mark.usefixtures("keep_torch_threads")
 
@@ -95,8 +96,8 @@ def test_dispatch_weights_and_actor_policy():
     cfg = _ddpg("agent.action_mask=objects")
     agent = make_agent(cfg)
     assert isinstance(agent, DDPGAgent) and arch_hash(cfg) == agent.arch != arch_hash(tiny_config())
-    actor = ActorPolicy(cfg, threads=None)
-    assert isinstance(actor.chain, DDPGPolicy)
+    actor = LearnedPolicy(cfg, threads=None)
+    assert isinstance(actor.chain, DDPGActing)
     actor.load_state(agent.weights(), version=1)
     env = make("2s", "xyt", seed=0)
     try:

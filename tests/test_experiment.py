@@ -1,4 +1,4 @@
-"""``asrse3 experiment`` (common/experiment.py): every experiment YAML plans into valid run configs at full and
+"""``asrse3 experiment`` (common/ops/experiment.py): every experiment YAML plans into valid run configs at full and
 reduced scale, bad input is refused naming it, and the report computes the seeds' mean and spread from real
 episode-record files (common.episodes.EpisodeLog) into the figure and the table."""
 
@@ -11,7 +11,7 @@ import pytest
 
 from common.config import ConfigError, load_config
 from common.episodes import EpisodeLog, EpisodeRecord
-from common.experiment import EXPERIMENTS_DIR, experiment_main, load_experiment, plan, report
+from common.ops.experiment import EXPERIMENTS_DIR, experiment_main, load_experiment, plan, report
 from common.rundir import RunDir
 
 NAMES = sorted(p.stem for p in EXPERIMENTS_DIR.glob("*.yaml"))

@@ -16,8 +16,8 @@ import pytest
 import torch
 from conftest import ROOT, run_cli, start_cli, tiny_config
 
+from common.ops.supervisor import prepare_run
 from common.rundir import RunDir
-from common.supervisor import prepare_run
 from common.transport import free_port
 
 DEFAULT = str(ROOT / "deploy/configs/default.yaml")

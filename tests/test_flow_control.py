@@ -17,11 +17,11 @@ import pytest
 import yaml
 from conftest import episode, free_port, start_cli
 
+from actor.outbox import TransitionSender
 from common.config import TransportConfig, load_config
-from common.flow import HOLD_TTL, FlowGate, FlowPublisher, decode_flow, encode_flow
+from common.flow import GO, HOLD, HOLD_TTL, FlowGate, FlowPublisher, decode_flow, encode_flow
 from common.keys import Keys
-from common.outbox import TransitionSender
-from common.transport import DataPublisher, QueueSubscriber, open_session, request_batch
+from common.transport import DataPublisher, QueueSubscriber, open_session
 from common.wire import (
     BatchMessage,
     Retry,
@@ -31,7 +31,8 @@ from common.wire import (
     decode_transition,
     encode_control,
 )
-from replay.ratelimit import GO, HOLD, RateLimiter, SampleToInsertRatio
+from learner.batches import request_batch
+from replay.ratelimit import RateLimiter, SampleToInsertRatio
 from replay.segment_log import SegmentLog
 
 

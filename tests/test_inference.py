@@ -21,7 +21,7 @@ import torch
 from conftest import ROOT, block_scene, cli_command, start_cli, tiny_config
 
 from actor.inference import BatchedPolicy, InferenceServer
-from actor.policy import ActorPolicy
+from actor.policy import LearnedPolicy
 from actor.remote import InferenceUnavailable, RemotePolicy
 from common.act_wire import (
     ActReply,
@@ -70,7 +70,7 @@ def test_batched_chain_returns_exactly_the_local_actions(space, precision, mask)
         "inference.device=cpu",
     )
     message = _weights(cfg)
-    local = ActorPolicy(cfg, threads=None)
+    local = LearnedPolicy(cfg, threads=None)
     local.apply(message)
     from common.wire import decode_weights
 
@@ -135,14 +135,14 @@ def test_bf16_broadcast_halves_the_message_and_keeps_local_equal_to_remote():
     for name, value in agent.weights().items():
         expected = torch.from_numpy(value).to(torch.bfloat16).float().numpy()
         np.testing.assert_array_equal(decoded.tensors[name], expected, err_msg=name)
-    local = ActorPolicy(cfg, threads=None)
+    local = LearnedPolicy(cfg, threads=None)
     local.apply(half)
     server = BatchedPolicy(cfg)
     server.apply_weights(decoded)
     obs = _observations(cfg, 8, seed=9)
     actions, qs = server.act_batch([ActRequest("a", i, o) for i, o in enumerate(obs)])
     np.testing.assert_array_equal(actions, np.concatenate([local.act(o).actions for o in obs]))
-    exact = ActorPolicy(cfg, threads=None)
+    exact = LearnedPolicy(cfg, threads=None)
     exact.apply(full)
     q_full = np.stack([exact.act(o).q_values[-1][0] for o in obs])
     assert np.abs(q_full - qs[-1]).max() < 1e-2  # bf16 autocast already rounds most weights this way
@@ -272,7 +272,7 @@ def test_dynamic_batching_counts_batches_and_bounds_the_lone_wait(hub, port):
         assert sorted(r.batch for r in replies.values()) == [2, 2, 4, 4, 4, 4]
         sizes, waits = srv.server.counters.batch_sizes[-2:], srv.server.counters.waits_ms[-2:]
         assert waits[sizes.index(4)] < 400  # the full batch closed at max_batch, before max_wait_ms
-        local = ActorPolicy(cfg, threads=None)
+        local = LearnedPolicy(cfg, threads=None)
         local.apply(hub.weights)
         for i, r in replies.items():
             np.testing.assert_array_equal(r.action, local.act(obs[i]).actions[0])
@@ -393,7 +393,7 @@ def test_remote_epsilon_stays_on_the_actor_and_matches_local(hub, port):
     srv = ServerThread(cfg)
     session = open_session(cfg.transport)
     remote = RemotePolicy(session, cfg, "3", start_timeout=30)
-    local = ActorPolicy(cfg, threads=None)
+    local = LearnedPolicy(cfg, threads=None)
     local.apply(hub.weights)
     try:
         obs = _observations(cfg, 10, seed=5)
@@ -476,7 +476,7 @@ def test_remote_policy_fails_over_when_its_server_is_killed(hub, port):
     procs = {sid: start_cli("inference", "--id", sid, "--device", "cpu", *sets) for sid in ("a", "b")}
     session = open_session(cfg.transport)
     remote = RemotePolicy(session, cfg, "7", start_timeout=60)
-    local = ActorPolicy(cfg, threads=None)
+    local = LearnedPolicy(cfg, threads=None)
     local.apply(hub.weights)
     try:
         deadline = time.monotonic() + 60

@@ -16,8 +16,8 @@ import pytest
 import yaml
 from conftest import ROOT
 
-from common.certs import certs_main
 from common.config import Config, load_config
+from common.ops.certs import certs_main
 from common.rundir import RunDir
 
 K8S = ROOT / "deploy" / "k8s"

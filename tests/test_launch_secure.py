@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, free_port
 
-from common.certs import certs_main
 from common.config import load_config
+from common.ops.certs import certs_main
 from common.security import ENV_PASSWORD, ENV_PASSWORD_FILE, ENV_USER, for_role
 from common.statkeys import ActorStat
 from common.wire import decode_stats

@@ -3,7 +3,7 @@
 The test process plays the actors' part: it watches ``weights``, ``stats/learner/0`` and ``alive/learner/0``,
 asks ``weights/latest``, publishes self-play transitions and finally a ``control`` stop. Checked: pretraining
 batches flow; the learner waits at the end of pretraining while the replay answers *retry* (no self-play data
-yet) and trains on once transitions arrive; weights come with growing versions and load into a Policy; a
+yet) and trains on once transitions arrive; weights come with growing versions and load into a QActing (the acting networks); a
 checkpoint appears in the run folder; losses reach the Rerun recording; a control stop writes a final
 checkpoint; ``--resume`` continues the step count and the weight versions.
 """
@@ -30,9 +30,9 @@ from common.rundir import RunDir
 from common.transition import Observation, Transition
 from common.transport import DataPublisher, QueueSubscriber, open_session, query_once
 from common.wire import decode_stats, decode_weights, encode_control, encode_transition
-from learner.agent import Policy
+from learner.agent import QActing
+from learner.algorithms import arch_hash
 from learner.checkpoint import read_header
-from learner.networks import arch_hash
 
 PRETRAIN_STEPS = 4
 
@@ -154,7 +154,7 @@ def test_learner_service_over_zenoh_with_the_replay(setup):
 
     latest = decode_weights(query_once(session, keys.weights_latest, None, timeout=10.0))
     assert latest.arch == arch_hash(cfg) and latest.step == PRETRAIN_STEPS
-    policy = Policy(cfg)
+    policy = QActing(cfg)
     policy.load_weights(latest.tensors, arch=latest.arch)
 
     _publish_selfplay(session, keys, setup["expert"], version=latest.version)

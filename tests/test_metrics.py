@@ -14,7 +14,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from common.config import TransportConfig
 from common.keys import Keys
-from common.metrics import CSV_NAME, MAX_SCALARS, MetricsRecorder, flatten, subscribe
+from common.ops.metrics import CSV_NAME, MAX_SCALARS, MetricsRecorder, flatten, subscribe
 from common.rundir import RunDir
 from common.transport import DataPublisher, open_session
 from common.wire import encode_stats
@@ -143,7 +143,7 @@ def test_short_run_and_its_continuation_leave_metrics_plots_and_recordings(tmp_p
     from conftest import ROOT, train_command
     from test_viz import recording_chunks
 
-    from common.plot import FIGURES
+    from common.ops.plot import FIGURES
 
     run = RunDir(tmp_path / "run")
     sets = ("run.name=ci-metrics", "learner.pretrain_steps=4", "learner.batch_size=8", "viz.every=2")

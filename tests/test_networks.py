@@ -4,10 +4,10 @@ import pytest
 import torch
 
 from common.config import load_config
+from learner.algorithms import arch_hash
 from learner.networks import (
     PAD_SIZE,
     QNetworks,
-    arch_hash,
     build_networks,
     net_spec,
     parameter_count,

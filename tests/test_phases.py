@@ -24,8 +24,8 @@ from replay.segment_log import SegmentLog
 
 
 def test_progress_and_status_show_the_phase_and_the_limiter():
+    from common.ops.status import render
     from common.statkeys import learner_phase
-    from common.status import render
 
     assert learner_phase({"phase": "pretrain", "step": 120, "pretrain_steps": 300}) == "pretrain 120/300"
     assert learner_phase({"phase": "selfplay", "step": 400, "pretrain_steps": 300}) == "selfplay"

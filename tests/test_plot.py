@@ -10,8 +10,8 @@ from conftest import run_cli
 from PIL import Image
 
 from common.episodes import EpisodeLog, EpisodeRecord
-from common.metrics import MetricsRecorder
-from common.plot import FIGURES, load_run, plot_runs
+from common.ops.metrics import MetricsRecorder
+from common.ops.plot import FIGURES, load_run, plot_runs
 from common.rundir import RunDir
 
 

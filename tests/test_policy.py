@@ -7,7 +7,7 @@ import pytest
 import torch
 from conftest import tiny_config
 
-from actor.policy import ActorPolicy, ArchitectureMismatch, epsilon_at
+from actor.policy import ArchitectureMismatch, LearnedPolicy, epsilon_at
 from common.config import load_config
 from common.transition import Observation
 from common.wire import WireError, encode_weights
@@ -35,7 +35,7 @@ def _message(agent: Agent, version: int = 1) -> bytes:
 
 
 def test_policy_sets_one_torch_thread():
-    ActorPolicy(tiny_config())
+    LearnedPolicy(tiny_config())
     assert torch.get_num_threads() == 1
 
 
@@ -44,7 +44,7 @@ def test_apply_weights_then_act_equals_agent_greedy_chain():
     torch.manual_seed(1)
     agent = Agent(cfg)
     torch.manual_seed(2)
-    policy = ActorPolicy(cfg, threads=None)
+    policy = LearnedPolicy(cfg, threads=None)
     assert not policy.has_weights
     assert policy.apply(_message(agent, version=3))
     assert policy.version == 3 and policy.has_weights
@@ -62,7 +62,7 @@ def test_apply_weights_then_act_equals_agent_greedy_chain():
 def test_6dof_chain_has_six_fields_and_matches_agent():
     cfg = tiny_config("env.action_space=6dof")
     agent = Agent(cfg)
-    policy = ActorPolicy(cfg, threads=None)
+    policy = LearnedPolicy(cfg, threads=None)
     policy.apply(_message(agent))
     obs = _obs(4, holding=True, channels=3)
     mine = policy.act(obs)
@@ -74,7 +74,7 @@ def test_6dof_chain_has_six_fields_and_matches_agent():
 def test_refuses_weights_of_another_architecture():
     cfg = tiny_config()
     other = Agent(load_config(None, ["model.width=0.25", "learner.device=cpu"]))
-    policy = ActorPolicy(cfg, threads=None)
+    policy = LearnedPolicy(cfg, threads=None)
     before = {k: v.clone() for k, v in policy.chain.nets.state_dict().items()}
     with pytest.raises(ArchitectureMismatch, match="architecture"):
         policy.apply(_message(other))
@@ -92,7 +92,7 @@ def test_refuses_bad_checksum():
     data = bytearray(_message(agent))
     # flip one byte deep inside the tensor data (msgpack framing sits at the front)
     data[len(data) // 2] ^= 0xFF
-    policy = ActorPolicy(cfg, threads=None)
+    policy = LearnedPolicy(cfg, threads=None)
     with pytest.raises(WireError, match="checksum"):
         policy.apply(bytes(data))
     assert policy.version == 0
@@ -102,7 +102,7 @@ def test_older_or_equal_version_is_skipped():
     cfg = tiny_config()
     torch.manual_seed(0)
     new, old = Agent(cfg), Agent(cfg)
-    policy = ActorPolicy(cfg, threads=None)
+    policy = LearnedPolicy(cfg, threads=None)
     assert policy.apply(_message(new, version=5))
     assert not policy.apply(_message(old, version=4))
     assert not policy.apply(_message(old, version=5))
@@ -113,7 +113,7 @@ def test_older_or_equal_version_is_skipped():
 
 def test_epsilon_random_actions_are_seeded_and_marked():
     cfg = tiny_config()
-    policy = ActorPolicy(cfg, threads=None)
+    policy = LearnedPolicy(cfg, threads=None)
     obs = _obs(7)
     a = policy.act(obs, epsilon=1.0, rng=np.random.default_rng(3))
     b = policy.act(obs, epsilon=1.0, rng=np.random.default_rng(3))

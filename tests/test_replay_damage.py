@@ -13,9 +13,9 @@ from conftest import episode
 
 from common.config import load_config
 from common.loglimit import RefusalLog
+from common.ops.status import render
 from common.rundir import RunDir
 from common.statkeys import ReplayStat
-from common.status import render
 from common.wire import encode_transition
 from replay.service import ReplayService
 

@@ -18,11 +18,11 @@ import pytest
 import yaml
 from conftest import free_port
 
+from actor.outbox import TransitionSender
 from common.config import TransportConfig, load_config
 from common.keys import Keys
-from common.outbox import TransitionSender
 from common.transition import Observation, Transition
-from common.transport import DataPublisher, Faults, QueueSubscriber, open_session, request_batch
+from common.transport import DataPublisher, Faults, QueueSubscriber, open_session
 from common.wire import (
     BatchMessage,
     WireSpec,
@@ -31,6 +31,7 @@ from common.wire import (
     encode_control,
     encode_transition,
 )
+from learner.batches import request_batch
 from replay.segment_log import SegmentLog
 
 SPEC = WireSpec.from_config(load_config(None))

@@ -1,10 +1,12 @@
 """Rules the whole repository keeps: the generated configuration reference is current, every config key says
-what it means, no file points outside the repository for its docs, and no function exceeds 60 lines."""
+what it means, no file points outside the repository for its docs, no function exceeds 60 lines, and the
+import rules of docs/design.md §2 hold with no import circle among the project's modules."""
 
 from __future__ import annotations
 
 import ast
 import subprocess
+from pathlib import Path
 
 from conftest import ROOT
 
@@ -79,3 +81,141 @@ def test_no_function_over_60_lines():
     )
     stale = [k for k in LONG_FUNCTIONS if k not in long]
     assert not stale, f"no longer over {MAX_FUNCTION_LINES} lines, drop them from LONG_FUNCTIONS: {stale}"
+
+
+PACKAGES = ("common", "actor", "learner", "replay")
+# What each role may import besides itself and common/ (docs/design.md §2): the actor only the learner's model
+# modules (algorithm factory, acting networks and greedy chain, encoders, the checkpoint reader), never its service.
+MAY_IMPORT: dict[str, set[str]] = {
+    "common": set(),
+    "replay": set(),
+    "learner": set(),
+    "actor": {
+        "learner.algorithms",
+        "learner.agent",
+        "learner.networks",
+        "learner.encoders",
+        "learner.checkpoint",
+    },
+}
+
+
+def _module_name(root: Path, path: Path) -> str:
+    parts = path.relative_to(root).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _type_checking_nodes(tree: ast.AST) -> set[int]:
+    """The nodes under ``if TYPE_CHECKING:`` (annotations only: never executed)."""
+    skip: set[int] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            skip.update(id(n) for stmt in node.body for n in ast.walk(stmt))
+    return skip
+
+
+def import_graph(root: Path, packages: tuple[str, ...] = PACKAGES) -> dict[str, set[str]]:
+    """Module → the project modules it imports, at any depth (inside functions too; not under TYPE_CHECKING).
+    ``from pkg import sub`` is an edge to ``pkg.sub`` when that is a module, else to ``pkg``."""
+    paths = {_module_name(root, p): p for pkg in packages for p in sorted((root / pkg).rglob("*.py"))}
+    graph: dict[str, set[str]] = {}
+    for name, path in paths.items():
+        tree = ast.parse(path.read_text(), filename=str(path))
+        skip, deps = _type_checking_nodes(tree), set()
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        for node in ast.walk(tree):
+            if id(node) in skip:
+                continue
+            if isinstance(node, ast.Import):
+                deps.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = package.split(".")[: len(package.split(".")) - node.level + 1]
+                    base = ".".join([*up, *([node.module] if node.module else [])])
+                subs = [f"{base}.{a.name}" for a in node.names if f"{base}.{a.name}" in paths]
+                deps.update(subs or [base])
+        graph[name] = {_owner(d, paths) for d in deps if _owner(d, paths) not in (None, name)}
+    return graph
+
+
+def _owner(dotted: str, paths: dict[str, Path]) -> str | None:
+    """The project module a dotted import name lands in (None: not the project's)."""
+    while dotted and dotted not in paths:
+        dotted = dotted.rpartition(".")[0]
+    return dotted or None
+
+
+def import_circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected groups of more than one module (Tarjan's algorithm, iteratively)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    circles: list[list[str]] = []
+    for start in sorted(graph):
+        if start in index:
+            continue
+        work = [(start, iter(sorted(graph[start])))]
+        index[start] = low[start] = len(index)
+        stack.append(start)
+        on_stack.add(start)
+        while work:
+            node, children = work[-1]
+            child = next(children, None)
+            if child is not None:
+                if child not in index:
+                    index[child] = low[child] = len(index)
+                    stack.append(child)
+                    on_stack.add(child)
+                    work.append((child, iter(sorted(graph.get(child, ())))))
+                elif child in on_stack:
+                    low[node] = min(low[node], index[child])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[node])
+            if low[node] == index[node]:
+                group = []
+                while True:
+                    member = stack.pop()
+                    on_stack.discard(member)
+                    group.append(member)
+                    if member == node:
+                        break
+                if len(group) > 1:
+                    circles.append(sorted(group))
+    return circles
+
+
+def test_no_import_circle():
+    circles = import_circles(import_graph(ROOT))
+    assert not circles, (
+        f"import circles (imports inside functions count): {circles}; move the shared piece to a lower module "
+        "or the command to common/ops/, instead of hiding the import in a function"
+    )
+
+
+def test_roles_import_only_what_docs_design_allows():
+    broken = []
+    for module, deps in sorted(import_graph(ROOT).items()):
+        role = module.split(".")[0]
+        for dep in sorted(deps):
+            if dep.split(".")[0] not in (role, "common") and dep not in MAY_IMPORT[role]:
+                broken.append(f"{module} imports {dep}")
+    assert not broken, f"imports across roles that docs/design.md §2 forbids: {broken}"
+
+
+def test_the_circle_check_finds_a_circle_hidden_in_a_function(tmp_path):
+    pkg = tmp_path / "common"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "low.py").write_text("def f():\n    from common import high  # hidden\n")
+    (pkg / "high.py").write_text("from common.low import f\n")
+    (pkg / "typed.py").write_text(
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from common import low\n"
+    )
+    (pkg / "rel.py").write_text("from .low import f\n")
+    graph = import_graph(tmp_path, ("common",))
+    assert graph["common.typed"] == set() and graph["common.rel"] == {"common.low"}
+    assert import_circles(graph) == [["common.high", "common.low"]]

@@ -2,7 +2,7 @@
 
 zenoh 1.10's session close was seen deadlocking on a transport lock in a router whose clients still pushed
 BLOCK traffic (the router of the Slurm test then outlived SIGTERM); the router now bounds its close
-(``common.transport.ROUTER_CLOSE_SECONDS``) and leaves without it. Real router processes, real Zenoh clients
+(``common.ops.router.ROUTER_CLOSE_SECONDS``) and leaves without it. Real router processes, real Zenoh clients
 in another process.
 """
 
@@ -17,7 +17,8 @@ import time
 import pytest
 from conftest import ROOT, start_cli
 
-from common.transport import ROUTER_CLOSE_SECONDS, free_port
+from common.ops.router import ROUTER_CLOSE_SECONDS
+from common.transport import free_port
 
 GRACE = ROUTER_CLOSE_SECONDS + 5.0  # the bounded close, the 0.5 s stop poll and a busy machine's slack
 

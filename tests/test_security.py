@@ -18,8 +18,8 @@ import pytest
 import zenoh
 from conftest import free_port
 
-from common.certs import certs_main
 from common.config import load_config
+from common.ops.certs import certs_main
 from common.security import (
     ENV_PASSWORD,
     ENV_PASSWORD_FILE,

@@ -19,7 +19,7 @@ import torch
 from conftest import ROOT, block_scene, run_cli, tiny_config
 
 from actor.evaluate import evaluate
-from actor.policy import ActorPolicy
+from actor.policy import LearnedPolicy
 from actor.serve import PolicyServer
 from common.act_wire import decode_serve_reply, encode_serve_request
 from common.client import PolicyClient, PolicyError, in_hand_image
@@ -123,7 +123,7 @@ def served(checkpoint, port):
 
 def test_client_gets_grid_action_pose_q_and_checkpoint_identity(served, checkpoint):
     server, client = served
-    local = ActorPolicy(server.cfg, threads=None)
+    local = LearnedPolicy(server.cfg, threads=None)
     local.load_state(server.policy.chain.weights(), version=3)
     hm = block_scene(np.random.default_rng(2), 1)[0]
     reply = client.act(hm)
@@ -161,7 +161,7 @@ def test_the_policy_server_applies_the_checkpoints_action_mask(tmp_path, space):
     torch.manual_seed({"xyt": 2, "6dof": 5}[space])  # weights whose unmasked chain leaves the objects here
     ckpt = save_checkpoint(tmp_path / "masked.ckpt", cfg, Agent(cfg).state_dict(), {"step": 1, "version": 1})
     server = PolicyServer(ckpt)
-    local, unmasked = ActorPolicy(cfg, threads=None), ActorPolicy(tiny_config(*sets), threads=None)
+    local, unmasked = LearnedPolicy(cfg, threads=None), LearnedPolicy(tiny_config(*sets), threads=None)
     for policy in (local, unmasked):
         policy.load_state(server.policy.chain.weights(), version=1)
     off = 0

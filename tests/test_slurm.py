@@ -245,7 +245,7 @@ def _check_the_run_after_the_job(run: RunDir, folder: Path, steps: tuple[str, st
     """Clean stops of the stateful roles, the actors' incarnations across the cancelled step (``steps``: it
     and the one that replaced it), newer weights than those of the ``first`` status picture, no role left."""
     # every role stopped cleanly: actors flushed, the learner checkpointed, the replay closed its log, the
-    # router left within its bounded close (common.transport.ROUTER_CLOSE_SECONDS)
+    # router left within its bounded close (common.ops.router.ROUTER_CLOSE_SECONDS)
     for role in ("router", "replay", "learner", "actor-0", "actor-1"):
         last = run.log(role).read_text().splitlines()[-1]
         assert f"{role} exited with 0" in last, f"{role}: {last}\n{_tails(folder)}"

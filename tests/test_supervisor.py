@@ -8,8 +8,8 @@ import time
 from conftest import tiny_config
 
 from common.identity import next_incarnation
+from common.ops.supervisor import Supervisor
 from common.rundir import RunDir
-from common.supervisor import Supervisor
 
 # stands in for `asrse3 actor`: prints the arguments the supervisor adds to the actor's command line
 PRINT_ARGS = [sys.executable, "-c", "import sys; print(' '.join(sys.argv[1:]))"]

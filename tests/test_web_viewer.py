@@ -30,7 +30,7 @@ SERVER = """
 import sys, time
 from common.actions import ActionGrid
 from common.viz import blueprint
-from common.webviewer import serve
+from common.ops.webviewer import serve
 viewer = serve("webtest", int(sys.argv[1]), int(sys.argv[2]), "256MiB", blueprint([0], ActionGrid()))
 print(viewer.grpc_url, flush=True)
 print(viewer.page_url, flush=True)
@@ -104,7 +104,7 @@ def test_browser_renders_streamed_recording(tmp_path):
 FALLBACK = """
 import sys
 from common.config import load_config
-from common.webviewer import start_viewer
+from common.ops.webviewer import start_viewer
 cfg = load_config(None, [f"viz.grpc_port={sys.argv[1]}", f"viz.web_port={sys.argv[2]}"])
 viewer = start_viewer(cfg, sys.argv[3])
 print(cfg.viz.enabled, cfg.viz.connect, flush=True)
@@ -135,7 +135,7 @@ def test_viewer_without_a_display_serves_the_web_viewer_with_a_note(mode):
 
 def test_rerun_save_defaults_to_the_run_folder(tmp_path):
     from common.config import load_config
-    from common.webviewer import prepare_viz
+    from common.ops.webviewer import prepare_viz
 
     cfg = load_config(None, ["run.name=r1"])
     assert prepare_viz(cfg, tmp_path / "recordings", None, "") is None

@@ -12,7 +12,7 @@ import types
 
 import pytest
 
-from actor.weights_gate import APPLY, CONFIRM, MAX_AHEAD, REFUSE, WeightsGate
+from actor.weights import APPLY, CONFIRM, MAX_AHEAD, REFUSE, WeightsGate
 from learner.versions import RUN_ID_FILE, VERSION_FILE, VersionCounter, VersionFileError, run_identity
 
 
@@ -130,18 +130,18 @@ def test_actor_weights_client_refuses_forged_and_foreign_weights(port):
 
     from conftest import tiny_config
 
-    from actor.policy import ActorPolicy
-    from actor.service import WeightsClient
+    from actor.policy import LearnedPolicy
+    from actor.weights import WeightsClient
     from common.config import TransportConfig
     from common.keys import Keys
     from common.runtime import Stop
     from common.transport import DataPublisher, open_session
     from common.wire import encode_weights
-    from learner.agent import Policy
+    from learner.agent import QActing
 
     cfg = tiny_config("run.name=gate")
-    keys, tensors = Keys("gate"), Policy(cfg, device="cpu").weights()
-    learned = ActorPolicy(cfg, threads=None)
+    keys, tensors = Keys("gate"), QActing(cfg, device="cpu").weights()
+    learned = LearnedPolicy(cfg, threads=None)
     latest = {"data": encode_weights(1, 1, learned.arch, tensors, run="gate:aaaa")}
     learner = open_session(TransportConfig(listen=[f"tcp/127.0.0.1:{port}"], shared_memory=False))
     actor = open_session(TransportConfig(connect=[f"tcp/127.0.0.1:{port}"], shared_memory=False))

@@ -250,7 +250,7 @@ def test_stats_and_control():
 
 
 def test_outbox_resends_with_backoff_and_forgets_acked():
-    from common.outbox import Outbox
+    from actor.outbox import Outbox
 
     box = Outbox(capacity=3, resend_seconds=1.0)
     for seq in range(3):
@@ -265,7 +265,7 @@ def test_outbox_resends_with_backoff_and_forgets_acked():
 
 
 def test_outbox_timeout_follows_the_ack_round_trip():
-    from common.outbox import Outbox
+    from actor.outbox import Outbox
 
     box = Outbox(capacity=8, resend_seconds=1.0)
     for seq in range(4):

@@ -1,6 +1,6 @@
 """``asrse3 plot RUN...``: PNG plots of one or more run folders, several runs overlaid on one figure.
 
-Reads what a run leaves (``common.metrics``'s ``metrics/scalars.csv``; ``episodes.csv`` when present, the
+Reads what a run leaves (``common.ops.metrics``'s ``metrics/scalars.csv``; ``episodes.csv`` when present, the
 durable per-episode records) and writes three figures:
 
 - ``success.png``: the paper-style success curve, success averaged over the last ``--window`` self-play
@@ -26,7 +26,7 @@ import numpy as np
 from common.cli import command
 from common.episodes import moving_average, read_episodes
 from common.errors import UsageError
-from common.metrics import CSV_FIELDS, CSV_NAME
+from common.ops.metrics import CSV_FIELDS, CSV_NAME
 from common.rundir import RunDir
 
 FIGURES = ("success.png", "losses.png", "throughput.png")

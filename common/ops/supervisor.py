@@ -40,13 +40,14 @@ from common.episodes import read_episodes, success_curve
 from common.errors import UsageError
 from common.identity import next_incarnation
 from common.keys import Keys
-from common.metrics import finish, open_recorder
+from common.ops.metrics import MetricsRecorder
+from common.ops.plot import plot_runs
+from common.ops.webviewer import VIEWER_MODES, Viewer, prepare_viz
 from common.progress import Progress
 from common.rundir import RunDir
 from common.runtime import TEARDOWN_SECONDS, RunOutcome, Stop, install_stop_signals
 from common.statkeys import ActorStat, LearnerStat, learner_phase
 from common.transport import free_port
-from common.webviewer import VIEWER_MODES, Viewer, prepare_viz
 
 __all__ = ["RunStats", "Supervisor", "free_port", "prepare_run", "train_main"]
 
@@ -155,6 +156,25 @@ class RunStats:
                 "learner": learner,
                 "replay": replay,
             }
+
+
+def open_recorder(cfg: Any, run_root: str | Path) -> MetricsRecorder:
+    """The recorder ``asrse3 train`` runs: into ``<run>/metrics``, and into Rerun when ``viz.enabled``."""
+    from common.viz import Viz  # rerun is imported only when a run records
+
+    viz = Viz(cfg.viz, cfg.run.name, "supervisor") if cfg.viz.enabled else None
+    return MetricsRecorder(RunDir(run_root).metrics, cfg.run.success_window, viz=viz)
+
+
+def finish(recorder: MetricsRecorder, run_root: str | Path, window: int) -> None:
+    """Close ``recorder`` and write the run's plots next to its metrics (a plot failure costs one line)."""
+    recorder.close()
+    try:
+        paths = plot_runs([run_root], recorder.dir, window)
+    except (OSError, ValueError) as exc:
+        print(f"asrse3: no plots for {run_root}: {exc}", file=sys.stderr)
+        return
+    print(f"asrse3: plots in {', '.join(str(p) for p in paths)}", file=sys.stderr)
 
 
 def _role_argv(command: str, run_dir: RunDir) -> list[str]:

@@ -29,7 +29,6 @@ import json
 import logging
 import math
 import re
-import sys
 import threading
 import time
 from collections import deque
@@ -183,27 +182,6 @@ class MetricsRecorder:
             self._csv_file.close()
         if self.viz is not None:
             self.viz.close()
-
-
-def open_recorder(cfg: Any, run_root: str | Path) -> MetricsRecorder:
-    """The recorder ``asrse3 train`` runs: into ``<run>/metrics``, and into Rerun when ``viz.enabled``."""
-    from common.viz import Viz
-
-    viz = Viz(cfg.viz, cfg.run.name, "supervisor") if cfg.viz.enabled else None
-    return MetricsRecorder(RunDir(run_root).metrics, cfg.run.success_window, viz=viz)
-
-
-def finish(recorder: MetricsRecorder, run_root: str | Path, window: int) -> None:
-    """Close ``recorder`` and write the run's plots next to its metrics (a plot failure costs one line)."""
-    from common.plot import plot_runs
-
-    recorder.close()
-    try:
-        paths = plot_runs([run_root], recorder.dir, window)
-    except (OSError, ValueError) as exc:
-        print(f"asrse3: no plots for {run_root}: {exc}", file=sys.stderr)
-        return
-    print(f"asrse3: plots in {', '.join(str(p) for p in paths)}", file=sys.stderr)
 
 
 def subscribe(session: Any, keys: Any, recorder: MetricsRecorder) -> Any:
