@@ -1,7 +1,7 @@
 """The project's own error base class: a mistake in input, config, files or messages, not a bug.
 
 Every ``asrse3`` command turns an ``Asrse3Error`` into one line on stderr and exit code 2
-(``common.runtime.cli_entry``); any other exception is a programming error and keeps its traceback.
+(``common.cli.command``); any other exception is a programming error and keeps its traceback.
 Subclasses also derive from ``ValueError`` where they replace one, so existing ``except ValueError`` keep working.
 """
 
