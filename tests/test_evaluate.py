@@ -4,12 +4,24 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 from conftest import tiny_config
 
 from actor.cli import eval_main
-from actor.evaluate import evaluate, read_policy_state, wilson_interval
+from actor.env.env import make
+from actor.env.expert import pick_action
+from actor.evaluate import (
+    FAILURE_CLASSES,
+    StepEvents,
+    diagnostics,
+    evaluate,
+    failure_class,
+    format_result,
+    read_policy_state,
+    wilson_interval,
+)
 from actor.policy import ArchitectureMismatch
 from common.config import load_config
 from learner.agent import Agent
@@ -43,6 +55,10 @@ def _check_result(result: dict, episodes: int) -> None:
     assert 0.0 <= lo <= result["success_rate"] <= hi <= 1.0
     assert 1.0 <= result["mean_length"] <= 10.0
     assert sum(result["failures"].values()) == episodes - result["successes"]
+    assert list(result["failure_classes"]) == list(FAILURE_CLASSES)
+    assert sum(result["failure_classes"].values()) == episodes - result["successes"]
+    assert sum(result["success_by_steps_left"].values()) == result["successes"]
+    assert all(0 <= n <= episodes for n in result["episodes_with_event"].values())
 
 
 def test_evaluate_tiny_checkpoint_is_well_formed_and_independent_of_workers(checkpoint):
@@ -91,3 +107,58 @@ def test_read_policy_state_returns_the_online_nets(tmp_path):
     assert got_cfg == cfg and counters["version"] == 1
     own = agent.nets.state_dict()
     assert set(tensors) == set(own) and all(torch.equal(tensors[k], own[k]) for k in own)
+
+
+def _scripted(task: str, seed: int, actions) -> tuple[StepEvents, dict]:
+    """Run ``actions`` (each a function of the env giving grid indices) in a real ``task`` episode, watched."""
+    cfg = tiny_config(f"env.task={task}")
+    env = make(task, seed=seed, config=cfg.env)
+    try:
+        env.reset()
+        watch, info = StepEvents(env, cfg.expert.separation), {}
+        for action in actions:
+            a = action(env)
+            watch.before_step()
+            _, _, _, info = env.step(a)
+            watch.after_step(info)
+    finally:
+        env.close()
+    return watch, info
+
+
+def test_a_pick_of_empty_floor_is_an_empty_grasp():
+    corner = lambda env: np.array([2, 2, 0])  # noqa: E731 - the 4s scatter keeps this corner empty
+    watch, info = _scripted("4s", 3, [corner, corner])
+    assert dict(watch.counts) == {"empty_grasp": 2} and info["primitive"] == "pick"
+    assert failure_class(info["invalid_reason"], watch.counts) == "empty_grasp"
+
+
+def test_a_cube_put_back_where_it_was_picked_is_no_change():
+    first = {}
+    same = lambda env: first.setdefault("a", pick_action(env, 0))  # noqa: E731
+    watch, info = _scripted("4s", 3, [same, same])
+    assert dict(watch.counts) == {"no_change": 1} and info["primitive"] == "place"
+    assert failure_class(None, watch.counts) == "no_change"
+    # the same pick, then a place on another cube: a stack, not "no change"
+    watch, _ = _scripted("4s", 3, [lambda env: pick_action(env, 0), lambda env: pick_action(env, 1)])
+    assert not watch.counts
+
+
+def test_failure_class_precedence_and_diagnostics_table():
+    assert failure_class("roof tipped over", {"no_change": 3}) == "invalid"
+    assert failure_class(None, {"empty_grasp": 1, "knocked_over": 1}) == "knocked_over"
+    assert failure_class(None, {"empty_grasp": 4, "no_change": 1}) == "no_change"
+    assert failure_class(None, {}) == "step_cap"
+    runs = [
+        {"success": True, "length": 7, "events": {}, "class": None},
+        {"success": True, "length": 10, "events": {"empty_grasp": 2}, "class": None},
+        {"success": False, "length": 10, "events": {"empty_grasp": 3}, "class": "empty_grasp"},
+    ]
+    d = diagnostics(runs, 10)
+    assert d["success_by_steps_left"] == {3: 1, 0: 1}
+    assert d["failure_classes"]["empty_grasp"] == 1 and d["events"]["empty_grasp"] == 5
+    assert d["episodes_with_event"]["empty_grasp"] == 2
+    result = {"task": "4s", "action_space": "xyt", "step": 1, "success_rate": 2 / 3, "ci95": [0.2, 0.9]}
+    result |= {"episodes": 3, "mean_length": 9.0, "failures": {"step cap": 1}, "seconds": 1.0}
+    text = format_result(result | d | {"steps_per_s": 27.0, "workers": 1})
+    assert "empty_grasp" in text and "successes by steps left (of 10): 3: 1, 0: 1" in text
