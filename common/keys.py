@@ -65,6 +65,15 @@ class Keys:
     def stats_all(self) -> str:
         return f"{self.prefix}/stats/**"
 
+    def stats_sender(self, key: str) -> tuple[str, str] | None:
+        """The (role, id) that the key ``stats/<role>/<id>`` names, else None. In the secure profile the
+        router lets a user publish only on its own stats key (docs/security.md), so this — never the
+        payload's ``role``/``id`` — is who sent a stats message: readers drop a message whose payload claims
+        another identity than its key."""
+        head = f"{self.prefix}/stats/"
+        parts = str(key).removeprefix(head).split("/") if str(key).startswith(head) else []
+        return (parts[0], parts[1]) if len(parts) == 2 and all(_CHUNK.match(p) for p in parts) else None
+
     def alive(self, role: str, ident: str | int) -> str:
         return f"{self.prefix}/alive/{check_chunk(role, 'role')}/{check_chunk(str(ident), 'role id')}"
 

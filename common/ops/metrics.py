@@ -194,6 +194,9 @@ def subscribe(session: Any, keys: Any, recorder: MetricsRecorder) -> Any:
         except WireError as exc:
             log.debug("metrics: ignored a bad stats message: %s", exc)
             return
+        if keys.stats_sender(str(sample.key_expr)) != (st.role, st.ident):
+            log.debug("metrics: ignored stats of %s/%s sent on %s", st.role, st.ident, sample.key_expr)
+            return  # the key is who sent it (Keys.stats_sender), not what the payload claims
         recorder.on_stats(st.role, st.ident, st.time, st.data)
 
     return session.declare_subscriber(keys.stats_all, on_sample)

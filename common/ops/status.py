@@ -33,6 +33,8 @@ def collect(transport: TransportConfig, run: str, seconds: float) -> dict[str, A
             st = decode_stats(bytes(sample.payload.to_bytes()))
         except WireError:
             return
+        if keys.stats_sender(str(sample.key_expr)) != (st.role, st.ident):
+            return  # the key is who sent it (Keys.stats_sender); a payload claiming another role is forged
         latest[f"{st.role}/{st.ident}"] = st.data
         if st.role == "actor" and ActorStat.SUCCESS in st.data:
             episodes.append(st.data)

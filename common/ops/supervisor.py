@@ -409,15 +409,19 @@ class Supervisor:
     def _subscribe_stats(self, hub: zenoh.Session) -> zenoh.Subscriber:
         from common.wire import WireError, decode_stats
 
+        keys = Keys(self.cfg.run.name)
+
         def on_sample(sample: zenoh.Sample) -> None:
             try:
                 st = decode_stats(bytes(sample.payload.to_bytes()))
             except WireError:
                 return
+            if keys.stats_sender(str(sample.key_expr)) != (st.role, st.ident):
+                return  # a payload claiming another role/id than its key (Keys.stats_sender) is forged
             self.stats.on_stats(st.role, st.ident, st.data)
             self.recorder.on_stats(st.role, st.ident, st.time, st.data)
 
-        return hub.declare_subscriber(Keys(self.cfg.run.name).stats_all, on_sample)
+        return hub.declare_subscriber(keys.stats_all, on_sample)
 
     def run(self, viewer: Viewer | None = None) -> int:
         self.recorder = open_recorder(self.cfg, self.run_dir.root)
