@@ -14,18 +14,23 @@ actor process::
     sender.close()
 
 The incarnation must change every time the actor process (re)starts (the supervisor passes a new one), so
-the replay can drop the dead incarnation's partial episode.
+the replay can drop the dead incarnation's partial episode. Each sender draws a random ``boot`` that rides
+every transition: a process started with an incarnation not newer than the last one the replay has seen
+for its id is refused by the replay (an ack with ``refused``), and ``send`` / ``flush`` then raise
+``IncarnationRefused`` with the replay's one-line reason, instead of having its transitions acknowledged as
+duplicates and not stored.
 """
 
 from __future__ import annotations
 
+import secrets
 import threading
 import time
 from collections import OrderedDict
 
 import zenoh
 
-from common.errors import UsageError
+from common.errors import Asrse3Error, UsageError
 from common.keys import Keys
 from common.transition import Transition
 from common.transport import DataPublisher, Faults
@@ -98,6 +103,10 @@ class Outbox:
         return list(self._items)
 
 
+class IncarnationRefused(Asrse3Error):
+    """The replay refused this sender process: its incarnation is not newer than the last one seen."""
+
+
 class TransitionSender:
     """Publishes one actor's transitions with sequence numbers, tracks acks, resends on a timer thread."""
 
@@ -116,6 +125,8 @@ class TransitionSender:
     ) -> None:
         self.actor = actor
         self.incarnation = int(incarnation)
+        self.boot = secrets.randbits(52)  # this process, told apart from another with the same incarnation
+        self.refused = ""  # the replay's reason, once it refused this process
         self.compress = compress
         self.outbox = Outbox(outbox_size, resend_seconds)
         self.next_seq = 0
@@ -136,6 +147,13 @@ class TransitionSender:
             return
         if ack.actor != self.actor or ack.incarnation != self.incarnation:
             return
+        if ack.boot is not None and ack.boot != self.boot:
+            return  # another process given the same incarnation (the replay refuses one of them)
+        if ack.refused:
+            with self._cond:
+                self.refused = ack.refused
+                self._cond.notify_all()
+            return
         with self._cond:
             self.outbox.ack(ack.seqs.tolist(), time.monotonic())
             self._cond.notify_all()
@@ -146,7 +164,7 @@ class TransitionSender:
             with self._cond:
                 if self._cond.wait_for(lambda: self._closed, timeout=period):
                     return
-                due = self.outbox.due(time.monotonic())
+                due = [] if self.refused else self.outbox.due(time.monotonic())
             for _, payload in due:
                 self._pub.put(payload)
 
@@ -164,12 +182,13 @@ class TransitionSender:
 
         ``outcome`` rides the episode's last transition to the replay, which records the episode durably
         when it stores that transition (so the record is as reliable as the data). Call it from one thread
-        (the actor loop)."""
+        (the actor loop). ``IncarnationRefused`` once the replay refused this process."""
         with self._cond:
-            if not self._cond.wait_for(lambda: not self.outbox.full, timeout=timeout):
+            if not self._cond.wait_for(lambda: self.refused or not self.outbox.full, timeout=timeout):
                 raise TimeoutError(
                     f"actor {self.actor}: outbox full for {timeout} s, no acks from the replay"
                 )
+            self._check_refused()
             seq = self.next_seq
             self.next_seq += 1
         payload = encode_transition(
@@ -182,6 +201,7 @@ class TransitionSender:
             policy_version=policy_version,
             compress=self.compress,
             outcome=outcome,
+            boot=self.boot,
         )
         with self._cond:
             self.outbox.add(seq, payload, time.monotonic())
@@ -193,10 +213,17 @@ class TransitionSender:
         with self._cond:
             return len(self.outbox)
 
+    def _check_refused(self) -> None:
+        if self.refused:
+            raise IncarnationRefused(f"actor {self.actor}: {self.refused}")
+
     def flush(self, timeout: float) -> bool:
-        """Wait until every sent transition is acknowledged (True) or ``timeout`` passes (False)."""
+        """Wait until every sent transition is acknowledged (True) or ``timeout`` passes (False);
+        ``IncarnationRefused`` once the replay refused this process."""
         with self._cond:
-            return self._cond.wait_for(lambda: len(self.outbox) == 0, timeout=timeout)
+            done = self._cond.wait_for(lambda: self.refused or len(self.outbox) == 0, timeout=timeout)
+            self._check_refused()
+            return bool(done)
 
     def close(self) -> None:
         with self._cond:

@@ -67,6 +67,10 @@ class ReplayStat:
     LOG_DAMAGE = "log_damage"  # stretches of bytes skipped (torn tails included)
     LOG_TORN = "log_torn"  # of those, torn tails (a crash mid-write)
     LOG_MISSING = "log_missing"  # segment files missing from the numbering (deleted?)
+    # "" while the storage folder takes writes; else why it does not (e.g. "No space left on device"): the
+    # replay then acknowledges nothing, the actors keep and resend, and it resumes by itself (show it):
+    STORAGE_ERROR = "storage_error"
+    WRITE_FAILURES = "write_failures"  # ingest rounds whose write failed, since this process started
     INSERT_RATE = "insert_rate"
     SAMPLE_RATE = "sample_rate"
 

@@ -13,8 +13,12 @@ wire dtypes, per-row shape and value bounds. Kinds and their encoders / decoders
   ``decode_transition(data, spec) -> TransitionMessage``; frame fields inside ``obs`` / ``next_obs``, row
   fields at the top level, scalars as msgpack scalars. The last transition of a self-play episode may
   carry ``outcome`` (``EpisodeOutcome``: success, invalid reason, learner step), from which the replay
-  writes the episode's durable record when it first stores that transition.
-- ``ack``: ``encode_ack(actor, incarnation, seqs)`` / ``decode_ack(data) -> Ack``.
+  writes the episode's durable record when it first stores that transition. ``boot`` (optional) is a
+  random number the sending process drew, so the replay tells a process restarted with the same
+  incarnation from a resend.
+- ``ack``: ``encode_ack(actor, incarnation, seqs, refused, boot)`` / ``decode_ack(data) -> Ack``; ``boot``
+  (optional) names the sender process it is for; with ``refused`` (a reason) it refuses that process
+  instead: it must stop (its incarnation is not newer than the last one the replay has seen for its id).
 - ``sample_request``: ``encode_sample_request(batch_size, phase)`` / ``decode_sample_request(data)``;
   phase is ``"pretrain"`` (expert table only) or ``"selfplay"`` (mixed by expert_fraction).
 - ``batch``: ``encode_batch(batch, ids=, table=, policy_version=, phase=)`` / ``decode_batch(data, spec)``;
@@ -82,7 +86,7 @@ _OUTCOME_KEYS = ("success", "invalid_reason", "learner_step")
 MAX_REASON_CHARS = 200
 _BATCH_EXTRA = ("ids", "table", "policy_version")
 KEYS: dict[str, tuple[str, ...]] = {  # the top-level keys of each kind (transition: see _transition_keys)
-    "ack": ("actor", "incarnation", "seqs"),
+    "ack": ("actor", "incarnation", "seqs", "refused", "boot"),
     "sample_request": ("batch_size", "phase"),
     "batch": ("phase", "n", "arrays", "meta"),
     "retry": ("reason", "after"),
@@ -323,6 +327,7 @@ class TransitionMessage:
     seq: int
     policy_version: int
     outcome: EpisodeOutcome | None = None
+    boot: int | None = None
 
 
 def _pack_obs(obs: Observation, schema: TransitionSchema, half: bool) -> dict[str, Any]:
@@ -342,9 +347,10 @@ def encode_transition(
     compress: bool = False,
     schema: TransitionSchema | None = None,
     outcome: EpisodeOutcome | None = None,
+    boot: int | None = None,
 ) -> bytes:
     """The ``transition`` message of ``tr`` (fields of ``schema``, default the built-in ones); ``outcome``
-    only on the last transition of an episode."""
+    only on the last transition of an episode; ``boot`` identifies the sending process."""
     schema = schema or default_schema()
     msg: dict[str, Any] = {
         "v": VERSION,
@@ -359,6 +365,8 @@ def encode_transition(
         "next_obs": _pack_obs(tr.next_obs, schema, half),
     }
     msg |= {f.name: _encode_value(f, _value(tr, f.name), half) for f in schema.row_fields}
+    if boot is not None:
+        msg["boot"] = int(boot)
     if outcome is not None:
         if not tr.done:
             raise ValueError("an episode outcome belongs on the episode's last transition (done = True)")
@@ -372,7 +380,7 @@ def encode_transition(
 
 def _transition_keys(schema: TransitionSchema) -> tuple[str, ...]:
     rows = tuple(f.name for f in schema.row_fields)
-    return _ENVELOPE + _TRANSITION_IDS + ("obs", "next_obs", "outcome") + rows
+    return _ENVELOPE + _TRANSITION_IDS + ("obs", "next_obs", "outcome", "boot") + rows
 
 
 def _outcome(msg: dict[str, Any], done: bool) -> EpisodeOutcome | None:
@@ -416,6 +424,7 @@ def decode_transition(data: bytes, spec: WireSpec, keep_half: bool = False) -> T
         seq=_int(msg, "seq"),
         policy_version=_int(msg, "policy_version"),
         outcome=_outcome(msg, bool(rows["done"])),
+        boot=_int(msg, "boot") if "boot" in msg else None,
     )
 
 
@@ -425,16 +434,25 @@ class Ack:
     actor: str
     incarnation: int
     seqs: np.ndarray  # int64
+    refused: str = ""  # non-empty: the sender process ``boot`` is refused, for this reason
+    boot: int | None = None
 
 
-def encode_ack(actor: str, incarnation: int, seqs: np.ndarray | list[int]) -> bytes:
-    msg = {
+def encode_ack(
+    actor: str, incarnation: int, seqs: np.ndarray | list[int], refused: str = "", boot: int | None = None
+) -> bytes:
+    """An ack of ``seqs``, or (``refused`` non-empty) the refusal of the sender process ``boot``."""
+    msg: dict[str, Any] = {
         "v": VERSION,
         "kind": "ack",
         "actor": check_chunk(actor, "actor id"),
         "incarnation": int(incarnation),
         "seqs": pack_array(np.asarray(seqs, dtype=np.int64).reshape(-1)),
     }
+    if refused:
+        msg["refused"] = refused[:MAX_REASON_CHARS]
+    if boot is not None:
+        msg["boot"] = int(boot)
     return _pack(msg, False)
 
 
@@ -443,7 +461,11 @@ def decode_ack(data: bytes) -> Ack:
     seqs = unpack_array(msg.get("seqs"), "seqs", ("<i8",), (None,))
     if ((seqs < 0) | (seqs > MAX_COUNTER)).any():
         raise WireError(f"field 'seqs': sequence numbers must lie in [0, {MAX_COUNTER}]")
-    return Ack(_chunk_field(msg, "actor"), _int(msg, "incarnation"), seqs.copy())
+    refused = _get(msg, "refused", str) if "refused" in msg else ""
+    if len(refused) > MAX_REASON_CHARS or not refused.isprintable():
+        raise WireError(f"field 'refused': not a printable line of <= {MAX_REASON_CHARS} chars")
+    boot = _int(msg, "boot") if "boot" in msg else None
+    return Ack(_chunk_field(msg, "actor"), _int(msg, "incarnation"), seqs.copy(), refused, boot)
 
 
 # -- sample request / batch / retry -----------------------------------------------------------------------

@@ -9,9 +9,13 @@ be deleted without losing duplicate detection); type 1 is a record (a wire messa
 compressed unless it already is). Every process start opens a fresh segment, so a damaged or torn file is
 never appended to; a segment rolls over once it passes ``segment_bytes``.
 
-Durability policy: ``append`` writes into the file buffer; ``sync`` flushes and ``fsync``s. The replay
-calls ``sync`` once per ingest round, before it sends the acks of that round, so an acknowledged transition
-survives a kill -9 of the process and a crash of the host.
+Durability policy: ``append`` (and ``start``'s header) only queue frames in memory; ``sync`` writes the
+queued frames and ``fsync``s. The replay calls ``sync`` once per ingest round, before it sends the acks of
+that round, so an acknowledged transition survives a kill -9 of the process and a crash of the host. A
+write or fsync that fails (disk full: ``OSError`` ENOSPC) raises; the caller then calls ``abort``, which
+cuts the file back to its last synced byte (or deletes a file whose header never became durable), forgets
+the queued frames and closes it: the file never holds the failed round, so the round can be written again
+(after a ``start``) once its transitions are resent.
 
 ``replay()`` reads every segment in order and yields ``("header", dict)`` and ``("record", bytes)``. Damage
 costs only the damaged bytes, and every loss is logged with the file and byte offsets and counted in
@@ -78,7 +82,10 @@ class SegmentLog:
         self._records: dict[Path, int] = {}  # records per segment file, oldest first
         self._file: Any = None
         self._path: Path | None = None
-        self._bytes = 0
+        self._bytes = 0  # bytes of the open segment, queued ones included
+        self._synced = 0  # of those, written and fsync'ed
+        self._queued = bytearray()
+        self._queued_records = 0
         self.cut = 0  # torn tails skipped during replay()
         self.damage: list[LogDamage] = []  # every stretch skipped during replay()
         self.missing: list[str] = []  # segment file names absent from the numbering
@@ -198,19 +205,24 @@ class SegmentLog:
 
     # -- writing ----------------------------------------------------------------------------------------
     def start(self, header: dict[str, Any]) -> None:
-        """Open a new segment beginning with ``header`` (call after ``replay`` and on every roll)."""
+        """Open a new segment beginning with ``header`` (call after ``replay``, on every roll and after an
+        ``abort``); the header is queued like a record and becomes durable with the next ``sync``."""
         self.close()
         existing = self.segments()
         index = _index(existing[-1]) + 1 if existing else 1
         self._path = self.dir / f"seg-{index:08d}.log"
-        self._file = self._path.open("xb")
+        self._file = self._path.open("xb", buffering=0)
         self._records[self._path] = 0
-        self._bytes = 0
+        self._bytes = self._synced = 0
         self._write(HEADER, msgpack.packb(header, use_bin_type=True))
+
+    @property
+    def is_open(self) -> bool:
+        return self._file is not None
 
     def _write(self, kind: int, payload: bytes) -> None:
         frame = FRAMES.pack(payload, kind)
-        self._file.write(frame)
+        self._queued += frame
         self._bytes += len(frame)
 
     def append(self, record: bytes) -> None:
@@ -219,16 +231,46 @@ class SegmentLog:
         self._write(
             RECORD, record if compression.is_compressed(record) else compression.compress(record, level=1)
         )
-        self._records[self._path] += 1
+        self._queued_records += 1
 
     @property
     def needs_roll(self) -> bool:
         return self._bytes >= self.segment_bytes
 
     def sync(self) -> None:
-        if self._file is not None:
-            self._file.flush()
-            os.fsync(self._file.fileno())
+        """Write the queued frames and fsync; after an ``OSError`` (disk full, I/O error) call ``abort``."""
+        if self._file is None:
+            return
+        view, done = memoryview(self._queued), 0
+        while done < len(view):
+            done += self._file.write(view[done:])
+        os.fsync(self._file.fileno())
+        self._synced = self._bytes
+        self._records[self._path] += self._queued_records
+        self._queued, self._queued_records = bytearray(), 0
+
+    def abort(self) -> None:
+        """After a failed ``sync``: cut the file back to its last durable byte (delete it if that is none),
+        forget the queued frames, close it. Never raises: a cut that fails leaves a torn tail, which
+        ``replay`` skips, and the file is never appended to again."""
+        if self._file is None:
+            return
+        path, synced = self._path, self._synced
+        try:
+            self._file.truncate(synced)
+        except OSError as exc:
+            log.warning(
+                "replay log %s: cannot cut back to byte %d (%s); a torn tail is left", path, synced, exc
+            )
+        try:
+            self._file.close()
+        except OSError:
+            pass
+        self._file, self._queued, self._queued_records = None, bytearray(), 0
+        self._bytes = self._synced = 0
+        if synced == 0:
+            path.unlink(missing_ok=True)
+            self._records.pop(path, None)
 
     def prune(self, keep: int) -> list[Path]:
         """Delete the oldest closed segments while the newer ones hold at least ``keep`` records."""
@@ -248,7 +290,17 @@ class SegmentLog:
         return sum(self._records.values())
 
     def close(self) -> None:
-        if self._file is not None:
+        """Sync and close the open segment; if that sync fails, what was queued is dropped (``abort``: it
+        was never acknowledged) and the error is logged, not raised."""
+        if self._file is None:
+            return
+        try:
             self.sync()
-            self._file.close()
-            self._file = None
+        except OSError as exc:
+            log.warning(
+                "replay log %s: the last queued frames could not be written (%s); dropped", self._path, exc
+            )
+            self.abort()
+            return
+        self._file.close()
+        self._file = None
