@@ -6,7 +6,8 @@ size, evaluation episodes and the paper's numbers. Every (task, algorithm, seed)
 
 1. ``asrse3 expert`` once per task and action space, when an algorithm learns from demonstrations;
 2. ``asrse3 train --episodes N`` (replay, learner and actors as processes; its run folder keeps the
-   per-episode records ``episodes.csv`` and the learner checkpoint);
+   per-episode records ``episodes.csv`` and the learner checkpoint), or, for an algorithm with
+   ``selfplay: false`` (the paper's BC), ``asrse3 pretrain`` on the expert data alone for its steps;
 3. ``asrse3 eval`` of the run's checkpoint (greedy success, 95 % interval).
 
 Then it writes, in ``<out>`` (default ``runs/experiments/<name>``): ``<name>.png`` — success (moving average
@@ -40,7 +41,7 @@ from common.config import ConfigError, load_config
 from common.episodes import moving_average, read_episodes
 from common.rundir import RunDir
 
-ROOT = Path(__file__).resolve().parents[1]  # the YAMLs name run configs relative to it
+ROOT = Path(__file__).resolve().parents[2]  # the repository: the YAMLs name run configs relative to it
 EXPERIMENTS_DIR = ROOT / "deploy" / "experiments"
 
 
@@ -51,6 +52,9 @@ class Algorithm:
     config: str  # run config file
     overrides: tuple[str, ...] = ()
     pretrain_steps: int | None = None  # this algorithm's own pretraining steps (else the experiment's)
+    selfplay: bool = (
+        True  # False: expert-only training (``asrse3 pretrain``), then evaluation (the paper's BC)
+    )
 
 
 @dataclass(frozen=True)
@@ -62,9 +66,10 @@ class Run:
     seed: int
     name: str
     overrides: tuple[str, ...]
-    episodes: int
+    episodes: int  # self-play episodes; 0: no self-play phase (pretrain, then evaluate)
     expert: int  # expert transitions; 0: no demonstrations
     action_space: str
+    pretrain_steps: int = 0
 
 
 @dataclass
@@ -104,6 +109,7 @@ def load_experiment(name_or_path: str) -> Experiment:
                 str(ROOT / a["config"]),
                 tuple(a.get("set", ())),
                 a.get("pretrain_steps"),
+                bool(a.get("selfplay", True)),
             )
             for a in data["algorithms"]
         ]
@@ -134,36 +140,37 @@ def plan(exp: Experiment, scale: float = 1.0, extra: Sequence[str] = ()) -> list
     for task in exp.tasks:
         for alg in exp.algorithms:
             base = load_config(alg.config, [*alg.overrides, *extra])
-            pretrain = exp.pretrain_steps if alg.pretrain_steps is None else alg.pretrain_steps
+            pretrain = _scaled(
+                exp.pretrain_steps if alg.pretrain_steps is None else alg.pretrain_steps, scale
+            )
+            if not alg.selfplay and not pretrain:
+                raise ConfigError(
+                    f"experiment '{exp.name}': {alg.name} has no self-play and no pretraining steps"
+                )
             expert = (
                 _scaled(exp.expert_transitions, scale, 200)
                 if base.replay.expert_fraction > 0 or pretrain
                 else 0
             )
+            # the replay's training offset (replay.min_size) shrinks with the episode budget, never below a batch
+            offset = _scaled(base.replay.min_size, scale, base.learner.batch_size)
             sets = [
                 *alg.overrides,
                 f"env.task={task}",
-                f"learner.pretrain_steps={_scaled(pretrain, scale)}",
+                f"learner.pretrain_steps={pretrain}",
                 f"model.width={max(base.model.width * scale, exp.min_width)}",
                 f"actor.epsilon_episodes={_scaled(base.actor.epsilon_episodes, scale)}",
+                f"replay.min_size={offset}",
                 f"run.success_window={_scaled(exp.window, scale)}",
                 *extra,
             ]
+            episodes = _scaled(exp.episodes, scale) if alg.selfplay else 0
             for seed in exp.seeds:
                 name = f"{exp.name}-{task}-{alg.name}-s{seed}"
                 overrides = (*sets, f"run.seed={seed}", f"run.name={name}")
                 load_config(alg.config, list(overrides))
                 runs.append(
-                    Run(
-                        task,
-                        alg,
-                        seed,
-                        name,
-                        overrides,
-                        _scaled(exp.episodes, scale),
-                        expert,
-                        base.env.action_space,
-                    )
+                    Run(task, alg, seed, name, overrides, episodes, expert, base.env.action_space, pretrain)
                 )
     return runs
 
@@ -208,6 +215,38 @@ def expert_file(run: Run, out: Path, cfg_path: str) -> Path:
     return path
 
 
+def _train(run: Run, out: Path, log: Path, minutes: float, actors: int) -> dict[str, Any]:
+    """``asrse3 train --episodes N``: pretraining (if any), then self-play through the service."""
+    sets = [a for o in run.overrides for a in ("--set", o)]
+    train = ["--config", run.algorithm.config, *sets, "--run-dir", str(out / "runs" / run.name)]
+    train += ["--episodes", str(run.episodes)]
+    if run.expert:
+        train += ["--expert", str(expert_file(run, out, run.algorithm.config))]
+    if minutes > 0:
+        train += ["--minutes", str(minutes)]
+    if actors > 0:
+        train += ["--actors", str(actors)]
+    return _last_json(_call(_cli("train", *train, "--json"), log))
+
+
+def _pretrain_only(run: Run, out: Path, log: Path) -> dict[str, Any]:
+    """No self-play phase (the paper's BC): ``asrse3 pretrain`` on the expert data for the run's steps into
+    the run folder's checkpoint (an interrupted one is resumed), which ``asrse3 eval`` then tests."""
+    ckpt = RunDir(out / "runs" / run.name).checkpoint
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    sets = [a for o in run.overrides for a in ("--set", o)]
+    args = [
+        "--config",
+        run.algorithm.config,
+        *sets,
+        "--expert",
+        str(expert_file(run, out, run.algorithm.config)),
+    ]
+    args += ["--steps", str(run.pretrain_steps), "--out", str(ckpt), *(["--resume"] if ckpt.exists() else [])]
+    _last_json(_call(_cli("pretrain", *args, "--json"), log))
+    return {"episodes": 0}
+
+
 def execute(
     run: Run, exp: Experiment, out: Path, scale: float, minutes: float, actors: int
 ) -> dict[str, Any]:
@@ -217,23 +256,10 @@ def execute(
     if result_path.is_file():
         return json.loads(result_path.read_text())
     log, t0 = out / "logs" / f"{run.name}.log", time.monotonic()
-    sets = [a for o in run.overrides for a in ("--set", o)]
-    train = [
-        "--config",
-        run.algorithm.config,
-        *sets,
-        "--run-dir",
-        str(run_dir),
-        "--episodes",
-        str(run.episodes),
-    ]
-    if run.expert:
-        train += ["--expert", str(expert_file(run, out, run.algorithm.config))]
-    if minutes > 0:
-        train += ["--minutes", str(minutes)]
-    if actors > 0:
-        train += ["--actors", str(actors)]
-    summary = _last_json(_call(_cli("train", *train, "--json"), log))
+    if run.episodes:
+        summary = _train(run, out, log, minutes, actors)
+    else:
+        summary = _pretrain_only(run, out, log)
     train_s = time.monotonic() - t0
     episodes = _scaled(exp.eval_episodes, scale, 10)
     ev = ["--checkpoint", str(RunDir(run_dir).checkpoint), "--task", run.task, "--episodes", str(episodes)]
@@ -319,7 +345,9 @@ def table(exp: Experiment, data: dict[tuple[str, str], np.ndarray], results: lis
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="asrse3 experiment", description="run one of the paper's experiments")
+    p = argparse.ArgumentParser(
+        allow_abbrev=False, prog="asrse3 experiment", description="run one of the paper's experiments"
+    )
     p.add_argument("name", help="experiment name (deploy/experiments/NAME.yaml) or a YAML path")
     p.add_argument("--scale", type=float, default=1.0, help="fraction of the paper's size (0 < S <= 1)")
     p.add_argument("--seeds", type=int, nargs="+", help="seeds to run (default: the experiment's)")
@@ -375,7 +403,10 @@ def experiment_main(argv: list[str] | None = None) -> int:
     out = Path(args.out or f"runs/experiments/{exp.name}")
     if args.plan:
         for run in runs:
-            print(f"{run.name}: episodes {run.episodes}, expert {run.expert}, {' '.join(run.overrides)}")
+            phase = f"episodes {run.episodes}" if run.episodes else "expert-only, then eval"
+            print(
+                f"{run.name}: {phase}, pretrain {run.pretrain_steps}, expert {run.expert}, {' '.join(run.overrides)}"
+            )
         return 0
     results, failed, t0 = [], [], time.monotonic()
     for i, run in enumerate(runs):

@@ -21,6 +21,7 @@ learner:
   pretrain_steps: 0
 replay:
   expert_fraction: 0.0
+  min_size: 1000  # the authors' training_offset: no update before 1000 self-play transitions are stored
 actor:
   count: 5
   epsilon_start: 0.5

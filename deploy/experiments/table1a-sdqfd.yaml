@@ -1,7 +1,9 @@
 # Table 1a / Fig. 6 (and appendix F's Fig. 11) of the paper (Section 5.2): SDQfD vs DQfD vs ADET vs DQN (with
 # pretraining) vs BC, each with the ASRSE3 and the FCN Q representation, on 5H1, H4, ImDis and ImRan, x-y-θ,
 # flat workspace. 50k expert transitions, 10k pretraining steps, then 50k self-play episodes (half of each
-# batch expert); BC trains 50k steps on the expert data and is only evaluated. 4 seeds, moving average of
+# batch expert); BC trains 50k steps on the expert data and is only evaluated (appendix E: "BC methods are
+# trained for 50k training steps using the expert transitions and tested for 1000 episodes"; selfplay: false
+# runs asrse3 pretrain, then asrse3 eval). 4 seeds, moving average of
 # 1000 episodes. The table's values are "average reward after 49k training episodes" (Table 1a; its first
 # column, printed "H1", is 5H1).
 title: "Table 1a / Fig. 6: SDQfD vs DQfD vs ADET vs DQN vs BC, ASRSE3 and FCN (x-y-θ)"
@@ -22,8 +24,8 @@ algorithms:
   - {name: fcn-adet, label: FCN ADET, config: deploy/configs/paper-xyt.yaml, set: [agent.algorithm=adet, model.architecture=fcn]}
   - {name: asrse3-dqn, label: ASRSE3 DQN (pretrained), config: deploy/configs/paper-xyt.yaml, set: [agent.algorithm=dqn]}
   - {name: fcn-dqn, label: FCN DQN (pretrained), config: deploy/configs/paper-xyt.yaml, set: [agent.algorithm=dqn, model.architecture=fcn]}
-  - {name: asrse3-bc, label: ASRSE3 BC, config: deploy/configs/paper-xyt.yaml, set: [agent.algorithm=bc], pretrain_steps: 50000}
-  - {name: fcn-bc, label: FCN BC, config: deploy/configs/paper-xyt.yaml, set: [agent.algorithm=bc, model.architecture=fcn], pretrain_steps: 50000}
+  - {name: asrse3-bc, label: ASRSE3 BC, config: deploy/configs/paper-xyt.yaml, set: [agent.algorithm=bc], pretrain_steps: 50000, selfplay: false}
+  - {name: fcn-bc, label: FCN BC, config: deploy/configs/paper-xyt.yaml, set: [agent.algorithm=bc, model.architecture=fcn], pretrain_steps: 50000, selfplay: false}
 paper:
   source: "Table 1a (average reward after 49k training episodes); DQN and BC appear only as curves in Fig. 6"
   values:
