@@ -43,6 +43,7 @@ def check_config(cfg: Config, run_dir: RunDir) -> None:
 
 def _expert_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
+        allow_abbrev=False,
         prog="asrse3 expert",
         description="Generate expert transitions by deconstruction (docs/environment.md §6) into a dataset file. "
         "Rerunning with the same arguments resumes an interrupted run; Ctrl-C keeps the finished episodes.",
@@ -141,7 +142,9 @@ def eval_main(argv: list[str] | None = None) -> int:
     from actor.evaluate import evaluate, format_result
 
     ap = argparse.ArgumentParser(
-        prog="asrse3 eval", description="greedy success rate of a checkpoint with a 95 % Wilson interval"
+        allow_abbrev=False,
+        prog="asrse3 eval",
+        description="greedy success rate of a checkpoint with a 95 % Wilson interval",
     )
     ap.add_argument("--checkpoint", required=True, help="learner checkpoint file")
     ap.add_argument("--task", help="task id (default: the checkpoint's env.task)")

@@ -209,7 +209,9 @@ def run_demo(server: PolicyServer, name: str, episodes: int, seed: int) -> dict[
 
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
-        prog="asrse3 serve", description="serve a checkpoint's greedy policy to a robot (docs/inference.md)"
+        allow_abbrev=False,
+        prog="asrse3 serve",
+        description="serve a checkpoint's greedy policy to a robot (docs/inference.md)",
     )
     ap.add_argument("--checkpoint", required=True, help="learner checkpoint file")
     ap.add_argument("--name", default=DEFAULT_NAME, help=f"policy name in the key (default {DEFAULT_NAME})")

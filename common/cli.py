@@ -95,7 +95,7 @@ def command(prog: str) -> Callable[[Main], Main]:
 def role_parser(prog: str, description: str, *, run_dir_help: str | None = None) -> argparse.ArgumentParser:
     """A parser with the options every role shares: ``--config``, ``--set`` and (when it has a run folder)
     ``--run-dir``; ``--json`` prints the summary as one JSON line at the end."""
-    ap = argparse.ArgumentParser(prog=prog, description=description)
+    ap = argparse.ArgumentParser(allow_abbrev=False, prog=prog, description=description)
     add_config_args(ap)
     if run_dir_help is not None:
         ap.add_argument("--run-dir", help=run_dir_help)

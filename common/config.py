@@ -30,6 +30,8 @@ class RunConfig:
     seed: int = 0  # base seed of envs, exploration and network initialisation
     out_dir: str = "runs"  # folder that holds the run folders
     success_window: int = 1000  # episodes in the moving average of the success curve (the paper's 1000)
+    # greedy evaluation episodes (held-out seeds) asrse3 train runs after pretraining and at the end (0: none)
+    eval_episodes: int = 5
 
 
 @dataclass
@@ -226,6 +228,7 @@ class VizConfig:
     grpc_port: int = 9876  # --viewer: port of the gRPC server asrse3 train serves and every role streams to
     web_port: int = 9090  # --viewer web: port of the web viewer page
     server_memory: str = "1GiB"  # --viewer: data the gRPC server keeps for a viewer that connects late
+    bind: str = "127.0.0.1"  # --viewer: the address the gRPC server and web viewer listen on (0.0.0.0: all)
 
 
 @dataclass

@@ -56,3 +56,47 @@ class Progress:
         if getattr(self.stream, "isatty", lambda: False)():
             self.stream.write("\n")
             self.stream.flush()
+
+
+MEASURE_STEPS = 10  # pretraining steps the learner's rate is measured over before the budget check
+
+
+def phase_text(phase: str, step: int, pretrain_steps: int, steps_per_s: float) -> str:
+    """The learner's phase with its own ETA: ``pretrain 122/300, self-play in ≈ 4m00s`` while pretraining
+    (``?`` until a rate is known), else the phase as it is (``selfplay``; ``-`` before the first stats)."""
+    if phase != "pretrain":
+        return phase
+    eta = (pretrain_steps - step) / steps_per_s if steps_per_s > 0 else float("inf")
+    return f"pretrain {step}/{pretrain_steps}, self-play in ≈ {format_seconds(eta)}"
+
+
+class PretrainClock:
+    """The learner's pretraining rate as this run measures it: steps per second since the first pretraining
+    step heard (startup excluded), ``measured`` once ``MEASURE_STEPS`` steps were seen."""
+
+    def __init__(self, measure_steps: int = MEASURE_STEPS) -> None:
+        self.measure_steps = measure_steps
+        self.first: tuple[float, int] | None = None
+        self.rate = 0.0
+        self.steps_seen = 0
+
+    @property
+    def measured(self) -> bool:
+        return self.steps_seen >= self.measure_steps and self.rate > 0
+
+    def update(self, phase: str, step: int, now: float | None = None) -> None:
+        """One learner stats message's phase and step (seen at ``now``, monotonic seconds)."""
+        if phase != "pretrain":
+            return
+        now = time.monotonic() if now is None else now
+        if self.first is None:
+            self.first = (now, step)
+            return
+        t0, s0 = self.first
+        self.steps_seen = step - s0
+        if now > t0 and self.steps_seen > 0:
+            self.rate = self.steps_seen / (now - t0)
+
+    def seconds_left(self, step: int, pretrain_steps: int) -> float:
+        """Seconds of pretraining left at the measured rate (inf before a rate)."""
+        return (pretrain_steps - step) / self.rate if self.rate > 0 else float("inf")

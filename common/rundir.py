@@ -106,6 +106,16 @@ class RunDir:
         return self.root / "summary.json"
 
     @property
+    def summaries(self) -> Path:
+        """Every invocation's summary, ``<n>.json`` for the n-th (1 = the first; a continued run adds one)."""
+        return self.root / "summaries"
+
+    @property
+    def evals(self) -> Path:
+        """One JSON line per greedy evaluation the supervisor ran (after pretraining, at the end of a run)."""
+        return self.root / "evals.jsonl"
+
+    @property
     def episodes(self) -> Path:
         """One CSV row per finished self-play episode (``common.episodes``, written by the replay), appended
         across continued runs."""

@@ -14,7 +14,9 @@ Entities: ``actor/<id>/heightmap``, ``actor/<id>/in_hand``, ``actor/<id>/q1`` (t
 viridis, with a colour bar whose ends are labelled with the map's min and max, and the chosen pixel as a
 labelled point), ``actor/<id>/levels`` (the q2..q5 bar charts over each level's values in degrees or cm,
 the chosen bin in red, one label per chart), ``actor/<id>/episode/{success,length}``, ``learner/loss/*``,
-``learner/td_error``, ``actors/success_rate``, ``actors/episode_length`` (from ``common.ops.metrics``).
+``learner/td_error``, ``actors/success_rate``, ``actors/episode_length`` (from ``common.ops.metrics``), ``run/status``
+(the supervisor's text: phase with its ETA, step, episodes, success, greedy evaluations, time left; it says
+that the actors wait while the learner pretrains, when their panels are still empty).
 """
 
 from __future__ import annotations
@@ -134,14 +136,20 @@ def blueprint(actor_ids: list[int], grid: ActionGrid):  # noqa: ANN201 - rerun.b
                 rrb.Spatial2DView(origin=f"actor/{a}/levels", name=f"actor {a} {levels} (chosen in red)"),
             )
         )
+    unit = rrb.ScalarAxis(range=(0.0, 1.0))
     curves = rrb.Horizontal(
-        rrb.TimeSeriesView(origin="actors/success_rate", name="success rate (moving average)"),
+        rrb.TextDocumentView(origin="run/status", name="run status"),
+        rrb.TimeSeriesView(origin="actors/success_rate", name="success rate (moving average)", axis_y=unit),
         rrb.TimeSeriesView(origin="actors/episode_length", name="episode length"),
         rrb.TimeSeriesView(origin="learner/loss", name="losses"),
         rrb.TimeSeriesView(origin="learner/td_error", name="TD error"),
     )
     return rrb.Blueprint(
-        rrb.Vertical(*actor_rows, curves), rrb.TimePanel(timeline="wall_time"), collapse_panels=True
+        rrb.Vertical(*actor_rows, curves),
+        rrb.TimePanel(
+            timeline="wall_time", play_state="following"
+        ),  # at the live edge, also when opened late
+        collapse_panels=True,
     )
 
 
@@ -251,6 +259,13 @@ class Viz:
         self._now(learner_step)
         for path, value in values.items():
             self.rec.log(path, self.rr.Scalars(float(value)))
+
+    def log_status(self, text: str) -> None:
+        """The run's status text (``run/status``, markdown), at the current wall time."""
+        if not self.enabled:
+            return
+        self._now()
+        self.rec.log("run/status", self.rr.TextDocument(text, media_type=self.rr.MediaType.MARKDOWN))
 
     def close(self) -> None:
         """Flush what is queued, waiting at most ``CLOSE_SECONDS``. A viewer that is gone costs no more here;

@@ -28,15 +28,23 @@ done
 bash deploy/setup_env.sh
 py=.venv/bin/python
 # task, action space, image size and expert size come from the effective config (YAML + --set), so the
-# cached dataset is the run's own: `--set env.task=4s` makes and uses data/4s-xyt-2000.expert
-read -r task space size n_default < <("$py" - "$config" "${sets[@]+"${sets[@]}"}" <<'PY'
+# cached dataset is the run's own: `--set env.task=4s` makes and uses data/4s-xyt-2000.expert. A bad key or
+# value stops here with the one line `asrse3 train` prints (common.cli.command), before any dataset is made.
+effective="$("$py" - "$config" "${sets[@]+"${sets[@]}"}" <<'PY'
 import sys
+from common.cli import command
 from common.config import load_config
-args = sys.argv[2:]
-c = load_config(sys.argv[1], [args[i + 1] for i in range(0, len(args), 2)])
-print(c.env.task, c.env.action_space, c.env.heightmap_size, c.expert.transitions)
+
+@command("asrse3 train")
+def effective(args: list[str]) -> int:
+    c = load_config(args[0], [args[i + 1] for i in range(1, len(args), 2)])
+    print(c.env.task, c.env.action_space, c.env.heightmap_size, c.expert.transitions)
+    return 0
+
+sys.exit(effective(sys.argv[1:]))
 PY
-)
+)" || exit $?
+read -r task space size n_default <<<"$effective"
 transitions="${transitions:-$n_default}"
 mkdir -p data
 suffix=""

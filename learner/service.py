@@ -10,7 +10,8 @@ makes the prefetch thread wait, so the learner slows instead of oversampling), `
   publishes it on ``weights`` and keeps it to answer ``weights/latest``; versions only ever grow,
   across restarts too (``learner.versions``). Actors play only with ``selfplay``-phase weights, so self-play starts with the
   first snapshot after pretraining (logged as "first self-play weights: version V at step S");
-- every ``learner.checkpoint_seconds`` write ``<run dir>/learner.ckpt`` atomically (and at the end);
+- every ``learner.checkpoint_seconds`` write ``<run dir>/learner.ckpt`` atomically (also at the step pretraining
+  ends and at the end);
 - every ``STATS_SECONDS`` publish ``stats/learner/0``: loss terms, TD error, steps/s, samples/s, policy lag
   (newest published version − the policy version of the self-play rows in the batch), replay retries;
 - log the loss terms and TD error to Rerun (``common.viz``; asynchronous, so it does not slow the loop).
@@ -252,6 +253,8 @@ class LearnerService(Service):
         self._track(reply)
         self._log_viz()
         due = self.weights_timer.due()
+        if self.agent.step == self.cfg.learner.pretrain_steps:
+            self.checkpoint()  # the pretrained nets, for the supervisor's greedy evaluation after pretraining
         if due or self.agent.step == self.cfg.learner.pretrain_steps:  # self-play starts without waiting
             self._publish_weights()
 

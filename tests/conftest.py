@@ -52,10 +52,11 @@ def cli_command(*args: str) -> list[str]:
 
 def train_command(run_dir: Path, expert: Path, *args: str, sets: tuple[str, ...] = ()) -> list[str]:
     """The command line of ``asrse3 train`` over the default config and ``expert`` into ``run_dir``, with the
-    small model (``model.width=0.125``), then ``args`` and a ``--set`` for each of ``sets``."""
+    small model (``model.width=0.125``) and no greedy evaluations (``run.eval_episodes=0``: they cost a run
+    ~20 s; ``sets`` can turn them on), then ``args`` and a ``--set`` for each of ``sets``."""
     config = str(ROOT / "deploy/configs/default.yaml")
     cmd = cli_command("train", "--config", config, "--expert", str(expert), "--run-dir", str(run_dir), *args)
-    for setting in ("model.width=0.125", *sets):
+    for setting in ("model.width=0.125", "run.eval_episodes=0", *sets):
         cmd += ["--set", setting]
     return cmd
 

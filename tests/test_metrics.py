@@ -89,14 +89,16 @@ def test_stream_to_tensorboard_and_csv_then_continue(tmp_path, port):
     assert rec.episodes == 3
     tb = _scalars(out)
     assert tb["learner/loss"] == [(10, 0.5)] and tb["learner/loss_td/q1"] == [(10, 0.25)]
-    assert tb["learner/td_error"][0][0] == 10 and tb["learner/q_pred/q1"][0][1] > 0.69
+    assert tb["learner/td_error"][0][0] == 10 and tb["debug/learner/q_pred/q1"][0][1] > 0.69
     assert tb["replay/sizes/selfplay"] == [(10, 4.0)] and tb["replay/samples_per_insert"] == [(10, 8.0)]
     assert [s for s, _ in tb["actor/success"]] == [1, 2, 3]
     assert [v for _, v in tb["actor/success_rate"]] == [1.0, 0.5, 0.5]  # window 2
-    assert tb["actor/weight_lag"] == [(1, 1.0), (2, 2.0), (3, 0.0)]
+    assert tb["debug/actor/weight_lag"] == [(1, 1.0), (2, 2.0), (3, 0.0)]
     assert "actor/task" not in tb and "learner/phase" not in tb and "actor/episode" not in tb
     rows = _rows(out)
-    assert {r["tag"] for r in rows} >= set(tb)
+    assert {r["tag"] for r in rows} >= {
+        t.removeprefix("debug/") for t in tb
+    }  # TensorBoard: internals under debug/
     assert sum(r["tag"] == "actor/success" for r in rows) == 3
 
     # a continued run (a new recorder on the same folder) appends: episodes count on, rows and events add up
@@ -160,7 +162,7 @@ def test_short_run_and_its_continuation_leave_metrics_plots_and_recordings(tmp_p
             assert (run.metrics / name).stat().st_size > 10_000
     (tb1, rows1, s1), (tb2, rows2, _) = runs
     for tag in ("learner/loss", "learner/td_error", "learner/steps_per_s", "replay/insert_rate",
-                "replay/sizes/selfplay", "actor/success_rate", "actor/length", "actor/weight_lag"):  # fmt: skip
+                "replay/sizes/selfplay", "actor/success_rate", "actor/length", "debug/actor/weight_lag"):  # fmt: skip
         assert tag in tb1, (tag, sorted(tb1))
     assert len(tb1["actor/success"]) >= 4 and len(tb2["actor/success"]) >= len(tb1["actor/success"]) + 4
     assert tb2["learner/loss"][-1][0] > tb1["learner/loss"][-1][0]  # the learner step went on

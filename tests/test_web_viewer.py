@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import base64
 import shutil
+import socket
 import subprocess
 import sys
 import textwrap
 import time
 from pathlib import Path
+from urllib.parse import urlparse
 
 import numpy as np
 import pytest
@@ -25,6 +27,7 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader
          "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
 YELLOW = np.array([253, 231, 37])  # the top of viridis: the Q-map's maximum and the colour bar's top
 RED = np.array([230, 40, 40])  # common.viz.CHOSEN_RGB
+LOCAL = {"localhost", "127.0.0.1"}
 
 SERVER = """
 import sys, time
@@ -83,6 +86,14 @@ def test_browser_renders_streamed_recording(tmp_path):
                 str(tmp_path / "profile"), executable_path=CHROMIUM, args=FLAGS, headless=True,
                 viewport={"width": 1600, "height": 900},
             )  # fmt: skip
+            hosts: set[str] = set()
+
+            def log_host(route):  # noqa: ANN001 - playwright Route: every request, outside ones refused
+                host = urlparse(route.request.url).hostname or ""
+                hosts.add(host)
+                (route.continue_ if host in LOCAL or not host else route.abort)()
+
+            browser.route("**/*", log_host)
             try:
                 tab = browser.pages[0] if browser.pages else browser.new_page()
                 tab.goto(page, wait_until="load", timeout=30_000)
@@ -94,8 +105,39 @@ def test_browser_renders_streamed_recording(tmp_path):
                     yellow, red = _fraction(shot, YELLOW), _fraction(shot, RED)
             finally:
                 browser.close()
+        assert hosts - LOCAL - {""} == set(), f"the page asked outside hosts: {sorted(hosts - LOCAL)}"
         assert yellow > 1e-4, f"no Q-map pixels in the rendered page after 100 s (screenshot {shot})"
         assert red > 1e-5, f"no chosen-bin pixels in the rendered page (screenshot {shot})"
+    finally:
+        server.kill()
+        server.wait()
+
+
+def _listening(port: int) -> list[str]:
+    """The local addresses of the TCP sockets listening on ``port`` (from /proc/net/tcp and tcp6)."""
+    found = []
+    for name in ("tcp", "tcp6"):
+        path = Path(f"/proc/net/{name}")
+        for line in path.read_text().splitlines()[1:] if path.is_file() else []:
+            local, state = line.split()[1], line.split()[3]
+            addr, hex_port = local.split(":")
+            if state == "0A" and int(hex_port, 16) == port:  # 0A: LISTEN
+                ip = socket.inet_ntop(socket.AF_INET, bytes.fromhex(addr)[::-1]) if len(addr) == 8 else addr
+                found.append(ip)
+    return found
+
+
+def test_viewer_ports_listen_on_loopback_only():
+    grpc_port, web_port = free_port(), free_port()
+    server = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(SERVER), str(grpc_port), str(web_port), "30"],
+        cwd=ROOT, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert server.stdout.readline().startswith("rerun+http://127.0.0.1:")
+        assert _listening(grpc_port) == ["127.0.0.1"] and _listening(web_port) == ["127.0.0.1"], (
+            _listening(grpc_port), _listening(web_port),
+        )  # fmt: skip
     finally:
         server.kill()
         server.wait()

@@ -38,7 +38,7 @@ def render_scene(task: str, seed: int, out: str, goal: bool = False, action_spac
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="asrse3 render", description=__doc__)
+    parser = argparse.ArgumentParser(allow_abbrev=False, prog="asrse3 render", description=__doc__)
     parser.add_argument("--task", default="4s", choices=TASK_NAMES)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="scene.png")

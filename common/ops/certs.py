@@ -116,6 +116,7 @@ def make_passwords(out: Path, users: list[str]) -> None:
 def certs_main(argv: list[str] | None = None) -> int:
     """``asrse3 certs --out DIR [--actors N | --actor-ids ...] [--run NAME] [--router-host H ...]``."""
     parser = argparse.ArgumentParser(
+        allow_abbrev=False,
         prog="asrse3 certs",
         description="make the CA, certificates, passwords and router config of the secure profile",
     )

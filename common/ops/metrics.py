@@ -4,7 +4,8 @@ Roles may run on different hosts and write no shared files, so one recorder subs
 role already publishes (``common.wire.encode_stats``) and writes them into ``<run dir>/metrics/``:
 
 - ``events.out.tfevents.*``: TensorBoard scalars (``tensorboard --logdir runs/``); one new file per recorder
-  start, which TensorBoard reads as the continuation of the same run folder.
+  start, which TensorBoard reads as the continuation of the same run folder. Tags outside ``HEADLINE``
+  (internal counters) are under ``debug/``, so the first page shows the curves a user reads.
 - ``scalars.csv``: the same points, one row each (``wall_time, role, id, step, tag, value``), appended.
 - ``state.json``: the run-wide episode count and the success window, so a continued run keeps counting.
 
@@ -49,6 +50,23 @@ MAX_DEPTH = 3
 _KEY = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 # Identity fields of an actor's episode result: the CSV's id column and the step already say them.
 _ACTOR_SKIP = frozenset({"episode", "incarnation"})
+# The tags TensorBoard's first page shows: success, episode length, losses, TD error, samples per insert,
+# throughput and replay sizes. Every other tag (counters, limiter internals, log damage) is written under
+# ``debug/`` in the event files; the CSV keeps every tag as it is.
+HEADLINE = frozenset(
+    {
+        "actor/success", "actor/success_rate", "actor/length", "actor/reward", "actor/steps_per_s",
+        "learner/loss", "learner/td_error", "learner/steps_per_s", "learner/samples_per_s",
+        "replay/samples_per_insert", "replay/insert_rate", "replay/sample_rate",
+    }
+)  # fmt: skip
+HEADLINE_PREFIXES = ("learner/loss_", "learner/td_error/", "replay/sizes/")
+DEBUG = "debug/"
+
+
+def tensorboard_tag(tag: str) -> str:
+    """``tag`` as the event files hold it: as it is for a ``HEADLINE`` tag, else under ``debug/``."""
+    return tag if tag in HEADLINE or tag.startswith(HEADLINE_PREFIXES) else DEBUG + tag
 
 
 def flatten(data: dict[str, Any], prefix: str = "", depth: int = 0) -> dict[str, float]:
@@ -146,7 +164,9 @@ class MetricsRecorder:
         if not values:
             return
         tags = {f"{role}/{k}": v for k, v in values.items()}
-        summary = self._summary(value=[self._summary.Value(tag=t, simple_value=v) for t, v in tags.items()])
+        summary = self._summary(
+            value=[self._summary.Value(tag=tensorboard_tag(t), simple_value=v) for t, v in tags.items()]
+        )
         self._tb.add_event(self._event(wall_time=wall_time, step=step, summary=summary))
         self._csv.writerows([round(wall_time, 3), role, ident, step, t, repr(v)] for t, v in tags.items())
         self.points += len(tags)
@@ -211,6 +231,7 @@ def metrics_main(argv: list[str] | None = None) -> int:
     from common.transport import open_session
 
     p = argparse.ArgumentParser(
+        allow_abbrev=False,
         prog="asrse3 metrics",
         description="record every role's stats of a run as TensorBoard event files and CSV "
         "(<run dir>/metrics); `asrse3 train` does this itself",

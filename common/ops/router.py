@@ -29,7 +29,9 @@ def _open_router_file(path: str) -> zenoh.Session:
 @command("asrse3 router")
 def router_main(argv: list[str] | None = None) -> int:
     """``asrse3 router --listen tcp/0.0.0.0:7447 [--connect E ...]``: a Zenoh router in this process."""
-    parser = argparse.ArgumentParser(prog="asrse3 router", description="run a Zenoh router in-process")
+    parser = argparse.ArgumentParser(
+        allow_abbrev=False, prog="asrse3 router", description="run a Zenoh router in-process"
+    )
     parser.add_argument(
         "--listen", action="append", default=[], help=f"endpoint (default {ROUTER_DEFAULT_LISTEN})"
     )

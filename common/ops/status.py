@@ -13,8 +13,10 @@ from common.cli import add_config_args, command
 from common.config import Config, TransportConfig, load_config
 from common.errors import TransportError, UsageError
 from common.keys import Keys
+from common.ops.greedy import eval_text, read_evals
+from common.progress import phase_text
 from common.rundir import RunDir
-from common.statkeys import ActorStat, LearnerStat, ReplayStat, learner_phase
+from common.statkeys import ActorStat, LearnerStat, ReplayStat
 
 
 def collect(transport: TransportConfig, run: str, seconds: float) -> dict[str, Any]:
@@ -92,8 +94,14 @@ def render(picture: dict[str, Any]) -> str:
         if damage := _log_damage(rep):
             lines.append(damage)
     if lrn := latest.get("learner/0"):
+        phase = phase_text(
+            str(lrn.get(LearnerStat.PHASE, "-")),
+            int(lrn.get(LearnerStat.STEP, 0)),
+            int(lrn.get(LearnerStat.PRETRAIN_STEPS, 0)),
+            float(lrn.get(LearnerStat.STEPS_PER_S, 0.0)),
+        )
         lines.append(
-            f"learner: step {lrn.get(LearnerStat.STEP, '?')}  phase {learner_phase(lrn)}  "
+            f"learner: step {lrn.get(LearnerStat.STEP, '?')}  phase {phase}  "
             f"weights v{lrn.get(LearnerStat.VERSION, '?')}  {lrn.get(LearnerStat.STEPS_PER_S, 0):.2f} steps/s  "
             f"policy lag {lrn.get(LearnerStat.POLICY_LAG, '?')}"
         )
@@ -108,7 +116,16 @@ def render(picture: dict[str, Any]) -> str:
     if eps:
         rate = sum(bool(e[ActorStat.SUCCESS]) for e in eps) / len(eps)
         lines.append(f"actors:  {len(eps)} episodes in the window, success {rate:.2f}")
+    else:
+        lines.append("actors:  no episode ended in the window (success –)")
+    if evals := picture.get("evals"):
+        lines.append(_evals_line(evals))
     return "\n".join(lines)
+
+
+def _evals_line(evals: list[dict[str, Any]]) -> str:
+    """The greedy evaluations of the run (``evals.jsonl``): ``greedy:  after pretraining 1/5 at step 300; ...``."""
+    return "greedy:  " + "; ".join(f"{e['label']} {eval_text(e)}" for e in evals)
 
 
 def render_summary(summary: dict[str, Any]) -> str:
@@ -122,6 +139,7 @@ def render_summary(summary: dict[str, Any]) -> str:
             f"(last 100: {float(summary.get('success_rate_last_100', 0)):.3f})",
             f"learner: step {learner.get(LearnerStat.STEP, '?')}  weights v{learner.get(LearnerStat.VERSION, '?')}",
             f"restarts {summary.get('restarts', {})}",
+            *([_evals_line(summary["greedy_evals"])] if summary.get("greedy_evals") else []),
         ]
     )
 
@@ -140,7 +158,9 @@ def _config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[
 
 @command("asrse3 status")
 def status_main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="asrse3 status", description="print the live picture of a run")
+    p = argparse.ArgumentParser(
+        allow_abbrev=False, prog="asrse3 status", description="print the live picture of a run"
+    )
     p.add_argument("--run-dir", help="a run folder made by `asrse3 train` (finds its config and endpoint)")
     add_config_args(p)
     p.add_argument("--seconds", type=float, default=3.0, help="how long to listen")
@@ -162,5 +182,6 @@ def status_main(argv: list[str] | None = None) -> int:
         picture["summary"] = json.loads(run_dir.summary.read_text())
         print(json.dumps(picture, default=str) if args.json else render_summary(picture["summary"]))
         return 0
+    picture["evals"] = read_evals(run_dir.evals) if run_dir is not None else []
     print(json.dumps(picture, default=str) if args.json else render(picture))
     return 0

@@ -21,6 +21,7 @@ import ctypes
 import ctypes.util
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -40,21 +41,23 @@ from common.episodes import read_episodes, success_curve
 from common.errors import UsageError
 from common.identity import next_incarnation
 from common.keys import Keys
+from common.ops.greedy import AFTER_PRETRAINING, AT_THE_END, END_TIMEOUT_S, GreedyEvals, eval_text, read_evals
 from common.ops.metrics import MetricsRecorder
 from common.ops.plot import plot_runs
 from common.ops.webviewer import VIEWER_MODES, Viewer, prepare_viz
-from common.progress import Progress
+from common.progress import PretrainClock, Progress, format_seconds, phase_text
 from common.rundir import RunDir
 from common.runtime import TEARDOWN_SECONDS, RunOutcome, Stop, install_stop_signals
-from common.statkeys import ActorStat, LearnerStat, learner_phase
+from common.statkeys import ActorStat, LearnerStat
 from common.transport import free_port
 
-__all__ = ["RunStats", "Supervisor", "free_port", "prepare_run", "train_main"]
+__all__ = ["RunStats", "Supervisor", "free_port", "prepare_run", "train_main", "write_summary"]
 
 MAX_RESTARTS = 5
 LOG_TAIL_LINES = 12  # lines of a failed role's log shown on the console
 # On one host the actors yield the CPU to the learner: with few cores, full-speed actors would starve it.
 ACTOR_NICE = 10
+STATUS_SECONDS = 2.0  # how often the viewer's status panel is refreshed
 
 
 _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
@@ -220,7 +223,7 @@ def prepare_run(cfg: Config, run_dir: RunDir, hub_port: int) -> Path:
 
 def _parse(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(
-        prog="asrse3 train", description="run replay, learner and actors on this host"
+        allow_abbrev=False, prog="asrse3 train", description="run replay, learner and actors on this host"
     )
     add_config_args(p, required=True)
     p.add_argument("--actors", type=int, help="number of actor processes (actor.count, at least 1)")
@@ -263,8 +266,30 @@ def check_run(cfg: Config, run_dir: RunDir, episodes: int, minutes: float) -> No
         raise UsageError(f"--actors / actor.count must be at least 1, got {cfg.actor.count}")
     if episodes < 0 or minutes < 0:
         raise UsageError(f"--episodes and --minutes must be >= 0, got {episodes} and {minutes}")
+    if cfg.actor.inference == "remote" and cfg.inference.servers < 1:
+        raise UsageError(
+            "actor.inference=remote needs an inference server and inference.servers is 0: add "
+            "--set inference.servers=1 (asrse3 train starts it beside the learner)"
+        )
     for check in ROLE_CHECKS.values():
         resolve(check)(cfg, run_dir)
+
+
+def write_summary(run_dir: RunDir, summary: dict[str, Any]) -> Path:
+    """``summary.json`` (this invocation's) and a copy as ``summaries/<n>.json``, n counting the invocations
+    of the run folder, so continuing a run never replaces an earlier summary (a ``summary.json`` left by a
+    version without ``summaries/`` becomes ``1.json``); ``summary["invocation"]`` is n. Returns the copy."""
+    run_dir.summaries.mkdir(parents=True, exist_ok=True)
+    kept = sorted(int(p.stem) for p in run_dir.summaries.glob("*.json") if p.stem.isdigit())
+    if not kept and run_dir.summary.is_file():
+        shutil.copyfile(run_dir.summary, run_dir.summaries / "1.json")
+        kept = [1]
+    n = (kept[-1] if kept else 0) + 1
+    text = json.dumps(summary | {"invocation": n}, indent=1, default=str)
+    copy = run_dir.summaries / f"{n}.json"
+    copy.write_text(text)
+    run_dir.summary.write_text(text)
+    return copy
 
 
 @command("asrse3 train")
@@ -316,6 +341,10 @@ class Supervisor:
         ]
         self.stats = RunStats()
         self.stop = Stop()
+        self.evals = GreedyEvals(run_dir, cfg.run.eval_episodes)
+        self.clock = PretrainClock()
+        self.saw_pretrain = self.evaluated_pretrain = self.warned = False
+        self.status_logged = 0.0
         # A rerun into the same folder continues the run: the replay restores its log, the learner resumes
         # from its checkpoint, and every actor start takes a new incarnation by the rule actors started
         # without a supervisor follow (common.identity.next_incarnation: Unix time in ms, past the last one
@@ -385,6 +414,63 @@ class Supervisor:
         elif self.actors and not any(actors_running) and all(a.exit_codes[-1:] == [0] for a in self.actors):
             self.stop.request(finished, "actors finished their episodes")
 
+    def _phase(self, learner: dict[str, Any]) -> str:
+        """The learner's phase with its ETA at the rate this run measured; starts the greedy evaluation
+        after pretraining when the learner reports self-play after a pretraining phase."""
+        phase, step = str(learner.get(LearnerStat.PHASE, "-")), int(learner.get(LearnerStat.STEP, 0))
+        total = int(learner.get(LearnerStat.PRETRAIN_STEPS, self.cfg.learner.pretrain_steps))
+        self.clock.update(phase, step)
+        self.saw_pretrain |= phase == "pretrain"
+        if phase == "selfplay" and self.saw_pretrain and not self.evaluated_pretrain:
+            self.evaluated_pretrain = self.evals.start(AFTER_PRETRAINING, self.stats.snapshot()["episodes"])
+        return phase_text(phase, step, total, self.clock.rate)
+
+    def _warn_budget(self, step: int, elapsed: float) -> None:
+        """Once the pretraining rate is measured: say so when ``--minutes`` leaves little or no self-play."""
+        if self.warned or not self.clock.measured or not self.budget_s:
+            return
+        self.warned = True
+        total = self.cfg.learner.pretrain_steps
+        pretrain_s = self.clock.seconds_left(step, total)
+        selfplay_s = self.budget_s - elapsed - pretrain_s
+        if selfplay_s >= max(0.25 * self.budget_s, 60.0):
+            return
+        fits = step + int(self.clock.rate * max(self.budget_s - elapsed, 0.0) / 2)
+        left = "no self-play" if selfplay_s <= 0 else f"≈ {format_seconds(selfplay_s)} of self-play"
+        print(
+            f"asrse3 train: warning: the learner pretrains at {self.clock.rate:.2f} steps/s on this machine "
+            f"(its first {self.clock.steps_seen} steps), so pretraining ends in ≈ {format_seconds(pretrain_s)} "
+            f"and the {self.budget_s / 60:g}-minute budget leaves {left}: give more --minutes, or fewer "
+            f"pretraining steps (--set learner.pretrain_steps={fits} takes half of the time left)",
+            file=sys.stderr,
+        )
+
+    def _log_status(self, fields: dict[str, Any], elapsed: float) -> None:
+        """The viewer's status panel (``run/status``), every ``STATUS_SECONDS``, when the run logs to Rerun."""
+        viz = self.recorder.viz
+        if viz is None or time.monotonic() - self.status_logged < STATUS_SECONDS:
+            return
+        self.status_logged = time.monotonic()
+        phase = str(fields["phase"])
+        waiting = (
+            " (the actors wait for pretraining to end: their panels fill then)"
+            if phase.startswith("pretrain")
+            else ""
+        )
+        left = (
+            f"{format_seconds(self.budget_s - elapsed)} of {self.budget_s / 60:g} min left"
+            if self.budget_s
+            else "no time budget"
+        )
+        lines = [
+            f"**{phase}**{waiting}",
+            f"learner step {fields['step']}, weights v{fields['version']}",
+            f"self-play episodes {fields['episodes']}, success (last 100) {fields['success']}",
+            f"greedy evaluation: {fields.get('greedy', 'none yet')}",
+            left,
+        ]
+        viz.log_status("\n\n".join(lines))
+
     def _tick(self, progress: Progress, t0: float) -> None:
         self._watch(self.replay)
         learner_running = self._watch(self.learner)
@@ -392,17 +478,22 @@ class Supervisor:
             self._watch(server)
         actors_running = [self._watch(a) for a in self.actors]
         self.recorder.flush_if_due()
+        self.evals.poll()
         snap = self.stats.snapshot()
         elapsed = time.monotonic() - t0
         learner = snap["learner"]
-        progress.update(
-            snap["episodes"] if self.budget_episodes else int(elapsed),
-            episodes=snap["episodes"],
-            success=round(snap["success_rate_window"], 3),
-            step=learner.get(LearnerStat.STEP, 0),
-            phase=learner_phase(learner),
-            version=learner.get(LearnerStat.VERSION, 0),
-        )
+        fields: dict[str, Any] = {
+            "episodes": snap["episodes"],
+            "success": round(snap["success_rate_window"], 3) if snap["episodes"] else "–",
+            "step": learner.get(LearnerStat.STEP, 0),
+            "phase": self._phase(learner),
+            "version": learner.get(LearnerStat.VERSION, 0),
+        }
+        if self.evals.done:
+            fields["greedy"] = eval_text(self.evals.done[-1])
+        progress.update(snap["episodes"] if self.budget_episodes else int(elapsed), **fields)
+        self._log_status(fields, elapsed)
+        self._warn_budget(int(learner.get(LearnerStat.STEP, 0)), elapsed)
         if not self.stop.is_set():
             self._check_budget(learner_running, actors_running, elapsed)
 
@@ -438,6 +529,7 @@ class Supervisor:
                 self._tick(progress, t0)
         finally:
             self._shutdown()
+            self._final_eval()
             sub.undeclare()
             hub.close()
             finish(self.recorder, self.run_dir.root, self.cfg.run.success_window)
@@ -464,6 +556,18 @@ class Supervisor:
                     role.signal(signal.SIGKILL)
                     role.proc.wait()
 
+    def _final_eval(self) -> None:
+        """The greedy evaluation of the final checkpoint, unless the run was interrupted or failed (an
+        evaluation after pretraining still running gets its bound first)."""
+        self.evals.poll(timeout=END_TIMEOUT_S)
+        if self.stop.outcome in (RunOutcome.INTERRUPTED, RunOutcome.FAILED) or self.stop.outcome is None:
+            self.evals.close()
+            return
+        if self.evals.start(AT_THE_END, self.stats.snapshot()["episodes"]):
+            print("asrse3 train: greedy evaluation of the final checkpoint ...", file=sys.stderr, flush=True)
+            if (record := self.evals.poll(timeout=END_TIMEOUT_S)) is not None:
+                print(f"asrse3 train: greedy evaluation: {eval_text(record)}", file=sys.stderr)
+
     def _summary(self, seconds: float) -> dict[str, Any]:
         snap = self.stats.snapshot()
         for role in self.roles:
@@ -483,6 +587,7 @@ class Supervisor:
             "replay": snap["replay"],
             "restarts": {r.name: r.restarts for r in self.roles},
             "exit_codes": {r.name: r.exit_codes for r in self.roles},
+            "greedy_evals": read_evals(self.run_dir.evals),  # the run's, continued runs included
             **self._episode_curve(),
         }
 
@@ -502,13 +607,15 @@ class Supervisor:
     def _summarise(self, seconds: float) -> int:
         """Write ``summary.json``, print the short summary; the exit code is the run outcome's."""
         summary = self._summary(seconds)
-        self.run_dir.summary.write_text(json.dumps(summary, indent=1, default=str))
+        write_summary(self.run_dir, summary)
         print(
             f"asrse3 train: {summary['outcome']}: {summary['stop_reason']}; summary in {self.run_dir.summary}",
             file=sys.stderr,
         )
         if self.as_json:
-            short = {k: v for k, v in summary.items() if k not in ("curve", "learner", "replay")}
+            short = {
+                k: v for k, v in summary.items() if k not in ("curve", "learner", "replay", "greedy_evals")
+            }
             print(json.dumps(short, default=str))
         else:
             print(

@@ -28,7 +28,9 @@ from common.rundir import RunDir
 
 
 def _parse(argv: list[str] | None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="prepare_run.py", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, prog="prepare_run.py", description=__doc__.split("\n\n")[0]
+    )
     ap.add_argument("--run-dir", required=True, help="run folder on storage every node shares")
     ap.add_argument("--router", required=True, help="this job's router endpoint, e.g. tcp/node17:7447")
     add_config_args(ap)  # --config is needed on the first submission only
