@@ -151,6 +151,9 @@ class ReplayConfig:
     sender_messages_per_s: float = 1000.0  # transitions/s one sender may sustain; 0: no limit
     sender_bytes_per_s: float = 64.0 * 1024 * 1024  # message bytes/s one sender may sustain; 0: no limit
     sender_burst_seconds: float = 2.0  # seconds of either rate a sender may send at once after idling
+    # Actor ids whose `expert: true` transitions go into the expert table (replay/senders.py), comma-separated;
+    # "*": any id; "auto": any in the open profile, none in the secure one (only the replay's --expert dataset)
+    expert_actors: str = "auto"
 
 
 @dataclass
