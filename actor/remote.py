@@ -142,7 +142,7 @@ class RemotePolicy:
                 raise ValueError("act: epsilon > 0 needs an rng (numpy Generator)")
             explored = bool(rng.random(1)[0] < epsilon)
             hm = np.asarray(obs.heightmap, np.float32)[None]
-            random = random_actions(hm, self.grid, rng, self.cfg.agent)[0]
+            random = random_actions(hm, self.grid, rng, self.cfg.agent, np.array([obs.holding]))[0]
             if explored:
                 return RemoteStep(random, self.version, None, True, None)
         reply = self._ask(obs, q_values, stop or threading.Event())

@@ -184,7 +184,7 @@ class ActorService(Service):
             return step.action, step.result(), eps, step.policy_version
         if self.weights is None:
             hm = np.asarray(obs.heightmap, np.float32)[None]
-            action = random_actions(hm, self.grid, self.rng, self.cfg.agent)[0]
+            action = random_actions(hm, self.grid, self.rng, self.cfg.agent, np.array([obs.holding]))[0]
             return action, None, 1.0, 0
         eps = self._epsilon()
         result = self.weights.learned.act(obs, eps, self.rng)

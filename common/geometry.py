@@ -32,6 +32,9 @@ HALF = CROP // 2
 # bias moves the boundary off them so float32 and float64 implementations agree.
 ROUND_BIAS = 1e-3
 PICK_WINDOW = 4  # half-width (px) of the heuristic-z window: rows px−4..px+3 (8×8)
+# Wider windows when placing a held elongated object, so its whole footprint is considered: the simulator's
+# heuristic (``heuristic_window``) and the action mask's reach for places (common.masks) both read them.
+PLACE_WINDOWS = {"brick": 18, "random_brick": 18, "roof": 13}
 PICK_MIN_Z = 0.01  # m: the lowest pick height the heuristic gives
 
 
@@ -188,6 +191,15 @@ def projection(
     vox = occ[b, idx[..., 0], idx[..., 1], idx[..., 2]] & ok
     vox = fill_holes(vox)
     return np.stack([vox.sum(axis=3), vox.sum(axis=2), vox.sum(axis=1)], axis=1).astype(np.float32)
+
+
+def heuristic_window(primitive: str, held: str | None) -> int:
+    """Half-width (px) of the heuristic-z window for ``primitive`` ("pick" or "place") with ``held`` (the held
+    object's kind, None when the gripper is empty): ``PLACE_WINDOWS`` for placing a held brick or roof, else
+    ``PICK_WINDOW``. The one definition the simulator's z and the action mask share."""
+    if primitive == "place" and held is not None:
+        return PLACE_WINDOWS.get(held, PICK_WINDOW)
+    return PICK_WINDOW
 
 
 def heuristic_z(

@@ -134,13 +134,17 @@ def greedy_chain(
 
 
 def random_actions(
-    heightmap: np.ndarray, grid: ActionGrid, rng: np.random.Generator, agent: AgentConfig
+    heightmap: np.ndarray,
+    grid: ActionGrid,
+    rng: np.random.Generator,
+    agent: AgentConfig,
+    holding: np.ndarray | None = None,
 ) -> np.ndarray:
     """ε-exploration (as the reference): a uniformly random pixel among ``common.masks.explore_pixels``
-    (on an object; inside the action mask when ``agent.action_mask`` is set; any pixel when none is), the
-    other fields uniform; (B, n) int64."""
+    (on an object; inside the action mask when ``agent.action_mask`` is set, which needs ``holding``, the
+    (B,) gripper states; any pixel when none is), the other fields uniform; (B, n) int64."""
     b = heightmap.shape[0]
-    allowed = explore_pixels(heightmap, agent).reshape(b, -1)
+    allowed = explore_pixels(heightmap, agent, holding).reshape(b, -1)
     scores = np.where(allowed, rng.random(allowed.shape), -1.0)
     px, py = grid.unflat_pixel(scores.argmax(axis=1))
     rest = [rng.integers(0, n, size=b) for n in grid.sizes[2:]]
@@ -282,13 +286,16 @@ class QActing(ActingBase):
         if g.shape != (b,):
             raise ValueError(f"{prefix}holding must have shape ({b},), got {g.shape}")
 
-    def _mask(self, hm: np.ndarray | torch.Tensor) -> torch.Tensor | None:
-        """``agent.action_mask`` of a heightmap batch as a tensor on this device (None without a mask)."""
+    def _mask(
+        self, hm: np.ndarray | torch.Tensor, g: np.ndarray | torch.Tensor | None = None
+    ) -> torch.Tensor | None:
+        """``agent.action_mask`` of a heightmap batch as a tensor on this device (None without a mask); ``g``,
+        the holding flags, is what the ``objects`` mask needs (pick or place reach)."""
         if self.cfg.agent.action_mask == "none":
             return None
         if not isinstance(hm, torch.Tensor):
             hm = self._tensor(hm)
-        return action_mask(hm, self.cfg.agent)
+        return action_mask(hm, self.cfg.agent, g)
 
     @torch.inference_mode()
     def act(
@@ -308,8 +315,8 @@ class QActing(ActingBase):
                 raise ValueError("act: epsilon > 0 needs an rng (numpy Generator)")
             explored = rng.random(b) < epsilon
             explore = self._tensor(explored)
-            random = self._tensor(random_actions(hm, self.grid, rng, self.cfg.agent))
-        mask = self._mask(hm)
+            random = self._tensor(random_actions(hm, self.grid, rng, self.cfg.agent, g))
+        mask = self._mask(hm, g)
         with autocast(self.device, self.amp):
             actions, qs = greedy_chain(
                 self.nets,
@@ -367,7 +374,8 @@ class Agent(Checkpointed, QActing):
     def _targets(self, t: dict[str, torch.Tensor]) -> list[torch.Tensor]:
         gamma, n_levels = self.cfg.agent.gamma, len(self.nets.spec.levels)
         if self.cfg.agent.target == "nstep":
-            mask = self._mask(t["next_hm"])  # the max over s' ranges over the allowed actions only
+            # the max over s' ranges over the allowed actions only
+            mask = self._mask(t["next_hm"], t["next_g"])
             _, qs = greedy_chain(
                 self.target, self.encoder, t["next_hm"], t["next_ih"], t["next_g"], mask=mask
             )
@@ -377,7 +385,7 @@ class Agent(Checkpointed, QActing):
             qs = evaluate_chain(self.target, self.encoder, t["hm"], t["ih"], t["g"], t["action"])
             inner = [q.float().amax(dim=1) for q in qs[1:]]
         q1_next, _ = self.target.q1(t["next_hm"], t["next_ih"])
-        q1_next = mask_q(select_head(q1_next, t["next_g"]).float(), self._mask(t["next_hm"]))
+        q1_next = mask_q(select_head(q1_next, t["next_g"]).float(), self._mask(t["next_hm"], t["next_g"]))
         q1_next_max = q1_next.amax(dim=1)
         return one_step_targets(inner, t["reward"], t["done"], q1_next_max, gamma)
 

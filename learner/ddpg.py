@@ -262,13 +262,13 @@ class DDPGActing(ActingBase):
         if rng is not None and self.cfg.agent.ddpg_noise > 0:
             unit = unit + rng.normal(0.0, self.cfg.agent.ddpg_noise, unit.shape)
         actions = to_grid(unit, self.grid)
-        allowed = action_mask(hm, self.cfg.agent)
+        allowed = action_mask(hm, self.cfg.agent, g)
         if allowed is not None:
             actions = snap_to_mask(actions, allowed)
         explored = np.zeros(len(hm), dtype=bool)
         if epsilon > 0.0:
             explored = rng.random(len(hm)) < epsilon
-            actions[explored] = random_actions(hm, self.grid, rng, self.cfg.agent)[explored]
+            actions[explored] = random_actions(hm, self.grid, rng, self.cfg.agent, g)[explored]
         return ActResult(actions, [], explored)
 
     def weights(self) -> dict[str, np.ndarray]:

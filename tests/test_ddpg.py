@@ -135,7 +135,9 @@ def test_learning_smoke_on_real_2s_places():
         snap, places = env.snapshot(), []
         for _ in range(400):
             env.restore(snap)
-            action = random_actions(obs.heightmap[None], env.grid, rng, cfg.agent)[0]
+            # drawn from the 4 px pick window (holding False) around the other cube, the places this test was
+            # sized on: in the 18 px place reach of the mask about 1 in 25 random places succeeds, not 1 in 5
+            action = random_actions(obs.heightmap[None], env.grid, rng, cfg.agent, np.array([False]))[0]
             nxt, reward, _, _ = env.step(action)
             places.append(Transition(obs, action, reward, True, nxt, 0, False))
         assert 0.1 < np.mean([t.reward > 0 for t in places]) < 0.4

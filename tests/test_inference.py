@@ -83,7 +83,7 @@ def test_batched_chain_returns_exactly_the_local_actions(space, precision, mask)
     np.testing.assert_array_equal(actions, expected)  # every level: pixel, θ (and z, φ, ψ)
     assert len(qs) == (2 if space == "xyt" else 5) and qs[0].shape == (12, 90, 90)
     assert len({tuple(a) for a in actions}) > 1  # the observations really differ
-    allowed = action_mask(np.stack([o.heightmap for o in obs]), cfg.agent)
+    allowed = action_mask(np.stack([o.heightmap for o in obs]), cfg.agent, np.array([o.holding for o in obs]))
     if mask == "objects":
         assert allowed[np.arange(12), actions[:, 0], actions[:, 1]].all()  # only above an object
         assert np.isneginf(qs[0][~allowed]).all() and np.isfinite(qs[0][allowed]).all()

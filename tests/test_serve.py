@@ -169,7 +169,7 @@ def test_the_policy_server_applies_the_checkpoints_action_mask(tmp_path, space):
         reply = decode_serve_reply(server.answer(encode_serve_request(1, hm)))
         obs = Observation(hm, np.zeros((in_hand_channels(space), 24, 24), np.float32), False)
         np.testing.assert_array_equal(reply.action, local.act(obs).actions[0])
-        allowed = action_mask(hm[None], cfg.agent)[0]
+        allowed = action_mask(hm[None], cfg.agent, np.array([obs.holding]))[0]
         assert allowed[reply.action[0], reply.action[1]]
         px, py = unmasked.act(obs).actions[0][:2]
         off += not allowed[px, py]

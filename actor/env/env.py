@@ -27,8 +27,6 @@ from common.config import EnvConfig
 from common.transition import Observation, in_hand_channels
 
 PRIMITIVES = ("pick", "place")
-# Wider heuristic-z windows when placing a held elongated object, so its whole footprint is considered.
-PLACE_WINDOWS = {"brick": 18, "random_brick": 18, "roof": 13}
 NOISE_CELLS = 6
 
 
@@ -191,10 +189,9 @@ class BlockEnv:
         return proj[0].astype(np.float32)
 
     def heuristic_z(self, heightmap: np.ndarray, px: int, py: int, primitive: str) -> float:
-        """``common.geometry.heuristic_z``, with the window widened when placing a held brick or roof."""
-        half = geometry.PICK_WINDOW
-        if primitive == "place" and self.holding is not None:
-            half = PLACE_WINDOWS.get(self.holding.kind, geometry.PICK_WINDOW)
+        """``common.geometry.heuristic_z``, with the window widened when placing a held brick or roof
+        (``common.geometry.heuristic_window``)."""
+        half = geometry.heuristic_window(primitive, self.holding.kind if self.holding is not None else None)
         return geometry.heuristic_z(heightmap, px, py, primitive, self.cfg, half)
 
     def object_poses(self) -> list[tuple[np.ndarray, np.ndarray]]:
