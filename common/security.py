@@ -86,7 +86,8 @@ def grants(user: str) -> Grants:
         ident = check_chunk(user[len("actor-") :], "actor id")
         return Grants(
             put=[f"transitions/{ident}", f"stats/actor/{ident}"],
-            sub=[f"acks/{ident}", "flow", "flow/**", "weights", "control"],
+            # stats/replay/*: the run's episode count, which the ε schedule follows (actor.schedule)
+            sub=[f"acks/{ident}", "flow", "flow/**", "weights", "control", "stats/replay/*"],
             query=["weights/latest", "act", "act/**"],
             token=[f"alive/actor/{ident}"],
             watch=["alive/inference/*"],  # remote mode picks a live inference server (actor.remote.ServerSet)
@@ -94,7 +95,8 @@ def grants(user: str) -> Grants:
     table = {
         "replay": Grants(
             put=["acks/*", "flow", "flow/**", "stats/replay/*"],
-            sub=["transitions/*", "control"],
+            # stats/learner/*: the learner's newest version bounds the actors' policy versions (replay.senders)
+            sub=["transitions/*", "control", "stats/learner/*"],
             answer=["sample"],
             token=["alive/replay/*"],
         ),
