@@ -9,8 +9,13 @@ closes what was opened) and closed when ``run`` returns.
 Threads, none of which blocks a Zenoh callback (callbacks only enqueue):
 - ingest: drains the transition queue in rounds; each message is validated (``wire.decode_transition``
   against the run's ``WireSpec``), checked against the delivery state (duplicates are re-acked, not stored;
-  stale incarnations are refused), appended to the segment log of its table, inserted; at the end of a round
-  the logs are fsync'ed and then every accepted or duplicate seq is acknowledged. A bad message is dropped
+  an incarnation older than the last one seen for its id, or the same one from another sender process, is
+  refused: an ack with ``refused`` tells that process why, naming the last one, and it exits), appended to
+  the segment log of its table; at the end of a round the logs are fsync'ed, then the round's new
+  transitions are inserted and every accepted or duplicate seq is acknowledged. A round whose write fails
+  (disk full) is undone and acknowledges nothing: the replay stays up, says so once in its log and in its
+  stats (``storage_error``), and the next round (the actors resend what was not acknowledged) tries again,
+  so it resumes by itself once there is space. A bad message is dropped
   with one log line naming its sender and the reason (the first ones of each reason; then a summary line of
   the counts every few seconds, ``common.loglimit``), and counted in ``rejected`` by reason.
 - sampler: answers sample requests (``wire.encode_sample_request(batch_size, phase)``) with a batch
@@ -32,17 +37,22 @@ Restart: the tables are rebuilt from the segment logs (``<storage>/expert``, nev
 ``<storage>/selfplay``, pruned to ``selfplay_capacity`` records) after the expert dataset, so every
 acknowledged transition is back exactly once: a record is logged only when its (actor, incarnation, seq) is
 new, so records are unique and restore inserts them all; the delivery state is the segment headers'
-snapshots plus those records, and the insert counters come back with them. Rejected counts restart at 0.
+snapshots plus those records, each actor's newest incarnation only (``replay.delivery``: the expert log is
+read before the self-play one, so an older incarnation's rows must not advance a newer one's state), and
+the insert counters come back with them. Rejected counts restart at 0. One replay per storage folder: a
+second one refuses to start (``replay.lock``).
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import threading
 import time
 from collections import Counter, defaultdict
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -56,22 +66,25 @@ from common.keys import Keys
 from common.loglimit import RefusalLog
 from common.rundir import RunDir
 from common.runtime import RoleRuntime, RunOutcome, Service, Stop
-from common.statkeys import ReplayStat
-from common.transport import QueueQueryable, QueueSubscriber
+from common.statkeys import LearnerStat, ReplayStat
+from common.transport import LatestSubscriber, QueueQueryable, QueueSubscriber
 from common.wire import (
     TransitionMessage,
     WireError,
     WireSpec,
     decode_sample_request,
+    decode_stats,
     decode_transition,
     encode_ack,
     encode_batch,
     encode_retry,
 )
 from replay.admission import Admission
-from replay.delivery import DUPLICATE, NEW_INCARNATION, STALE, Delivery
+from replay.delivery import DUPLICATE, NEW_INCARNATION, REUSED, STALE, Delivery
+from replay.lock import StorageLock
 from replay.ratelimit import RateLimiter
 from replay.segment_log import SegmentLog
+from replay.senders import SenderChecks, expert_ids
 from replay.storage import EXPERT, SELFPLAY, TABLE_NAMES, ReplayStorage
 
 log = logging.getLogger(__name__)
@@ -79,6 +92,7 @@ log = logging.getLogger(__name__)
 STATS_SECONDS = 1.0
 INGEST_ROUND = 256  # messages per ingest round (one fsync and one ack per actor per round)
 RETRY_AFTER = 0.05  # seconds a refused learner is asked to wait
+STALE_REASON = "stale_incarnation"  # the rejected-count reason of a STALE transition
 ACTIVE_SECONDS = 5.0  # an actor that inserted this recently may have one env step in flight (flow control)
 FINAL_DRAIN_SECONDS = 2.0  # longest the ingest goes on after a stop, while transitions still arrive
 
@@ -94,6 +108,20 @@ def check_dataset_header(header: dict[str, Any], spec: WireSpec, path: str, task
     for key, value in want.items():
         if key in header and header[key] != value:
             raise DatasetError(f"expert dataset '{path}': {key} is {header[key]!r}, this run needs {value!r}")
+
+
+@dataclass
+class Round:
+    """What one ingest round answers: seqs to acknowledge per sender process (actor, incarnation, boot),
+    and the refused sender processes -> the reason they are told."""
+
+    acks: dict[tuple[str, int, int | None], list[int]] = field(default_factory=dict)
+    refused: dict[tuple[str, int, int | None], str] = field(default_factory=dict)
+
+
+def _oserror(exc: OSError) -> str:
+    name = errno.errorcode.get(exc.errno or 0, "")
+    return f"{exc.strerror or exc}{f' ({name})' if name else ''}"
 
 
 class ReplayService(Service):
@@ -128,6 +156,7 @@ class ReplayService(Service):
         self._flow_lock = threading.Lock()
         self._last_insert: dict[str, float] = {}  # self-play actor -> monotonic time of its last insert
         self.admission = Admission(rc.sender_messages_per_s, rc.sender_bytes_per_s, rc.sender_burst_seconds)
+        self.senders = SenderChecks(expert_ids(rc.expert_actors, cfg.transport.security.enabled))
         self.delivery = Delivery()
         self.rng = np.random.default_rng(seed)
         self.rejected: Counter[str] = Counter()
@@ -136,8 +165,11 @@ class ReplayService(Service):
         self.inserted = [0, 0]
         self.samples_served = 0
         self.retries = 0
+        self.storage_error = ""  # why the last round's write failed; "" once writes succeed
+        self.write_failures = 0
         self.failure: BaseException | None = None
         with contextlib.ExitStack() as files:
+            files.enter_context(contextlib.closing(StorageLock(self.storage_dir)))
             self.logs = tuple(
                 files.enter_context(contextlib.closing(SegmentLog(self.storage_dir / name, rc.segment_bytes)))
                 for name in TABLE_NAMES
@@ -148,8 +180,7 @@ class ReplayService(Service):
                 n = self.storage.add_expert_batches(batches)
                 log.info("loaded %d expert transitions from %s", n, expert_path)
             self._restore()
-            for lg in self.logs:
-                lg.start(self._header())
+            self._open_logs()
             self._open_runtime(cfg, session, stop, files.pop_all())
 
     def _open_runtime(
@@ -166,6 +197,7 @@ class ReplayService(Service):
         self.session, self.keys = rt.session, rt.keys
         with rt.guard():
             self.transitions = rt.enter(QueueSubscriber(rt.session, rt.keys.transitions_all))
+            self.learner_stats = rt.enter(LatestSubscriber(rt.session, rt.keys.stats("learner", 0)))
             self.queryable = rt.enter(QueueQueryable(rt.session, rt.keys.sample))
             self.flow = rt.enter(FlowPublisher(rt.session, rt.keys))
             rt.announce()
@@ -190,7 +222,12 @@ class ReplayService(Service):
                 except WireError as exc:
                     log.warning("replay log %s: skipping an undecodable record: %s", lg.dir, exc)
                     continue
-                self._store(msg, item, persist=False)  # records are unique: each was logged once, when new
+                # records are unique (each was logged once, when new): every one is inserted, and an older
+                # incarnation's leaves the newer one's delivery state as it is (Delivery.accept)
+                new = self.delivery.classify(msg.actor, msg.incarnation, msg.seq, msg.boot) == NEW_INCARNATION
+                self._insert(msg, new, live=False)
+        for actor in list(self.delivery.actors):  # rows of older incarnations restored after newer ones
+            self.storage.end_streams(actor, self.delivery.last_incarnation(actor))
         self.limiter.restore(self.inserted[SELFPLAY])
         restored = self.storage.sizes()
         if any(lg.records for lg in self.logs):
@@ -202,6 +239,22 @@ class ReplayService(Service):
                 dict(zip(TABLE_NAMES, self.inserted, strict=True)),
             )
 
+    def _open_logs(self) -> bool:
+        """Start a segment in every log that has none open (at start, and after a failed write); False if
+        the storage folder does not take it (the failure is noted as a failed write)."""
+        return all(self._start_segment(lg) for lg in self.logs if not lg.is_open)
+
+    def _start_segment(self, lg: SegmentLog) -> bool:
+        """Start a segment in ``lg`` with a durable header; False (nothing left of it) if that fails."""
+        try:
+            lg.start(self._header())
+            lg.sync()
+        except OSError as exc:
+            lg.abort()
+            self._write_failed(exc)
+            return False
+        return True
+
     # -- ingest -----------------------------------------------------------------------------------------
     def _reject(self, sender: str, reason: str, detail: str) -> None:
         self.rejected[reason] += 1
@@ -209,15 +262,23 @@ class ReplayService(Service):
             reason, "replay: dropped a transition from '%s': %s", sender, detail, sender=sender
         )
 
-    def _store(self, msg: Any, raw: bytes, persist: bool) -> None:
-        """Persist (when ingesting) and insert one accepted transition, and record it as delivered."""
-        if self.delivery.classify(msg.actor, msg.incarnation, msg.seq) == NEW_INCARNATION:
+    def _refuse(self, msg: TransitionMessage, status: str, refused: dict) -> None:
+        """Drop a transition of an incarnation that is not the newest of its id (or is it, from another
+        process), and note the refusal its sender process is sent."""
+        last = self.delivery.last_incarnation(msg.actor)
+        other = ", from another process" if status == REUSED else ""
+        detail = (
+            f"incarnation {msg.incarnation} is not newer than the last one seen for this id ({last}{other}); "
+            "start the actor with a larger --incarnation or with --incarnation auto"
+        )
+        self._reject(msg.actor, STALE_REASON if status == STALE else status, detail)
+        refused[(msg.actor, msg.incarnation, msg.boot)] = f"the replay refused it: {detail}"
+
+    def _insert(self, msg: TransitionMessage, new_incarnation: bool, live: bool) -> None:
+        """Insert one durable transition into its table and record it as delivered."""
+        if new_incarnation:
             self.storage.end_streams(msg.actor, msg.incarnation)
         code = EXPERT if msg.transition.expert else SELFPLAY
-        if persist:
-            if code == SELFPLAY and msg.outcome is not None:
-                self._record_episode(msg)
-            self.logs[code].append(raw)
         self.storage.add(
             msg.transition,
             actor=msg.actor,
@@ -226,11 +287,11 @@ class ReplayService(Service):
             t=msg.t,
             policy_version=msg.policy_version,
         )
-        self.delivery.accept(msg.actor, msg.incarnation, msg.seq)
+        self.delivery.accept(msg.actor, msg.incarnation, msg.seq, msg.boot)
         self.inserted[code] += 1
         if code == SELFPLAY:
             self.limiter.insert()
-            if persist:
+            if live:
                 self._last_insert[msg.actor] = time.monotonic()
 
     def _record_episode(self, msg: TransitionMessage) -> None:
@@ -261,14 +322,44 @@ class ReplayService(Service):
             lim = self.limiter
             self.flow.update(state, lim.inserts, lim.samples, lim.ratio, now)
 
-    def ingest(self, items: list[tuple[str, bytes]]) -> dict[tuple[str, int], list[int]]:
-        """One ingest round: returns the seqs to acknowledge per (actor, incarnation), logs synced."""
-        acks: dict[tuple[str, int], list[int]] = defaultdict(list)
+    def _vetted(self, msg: TransitionMessage, refused: dict) -> bool:
+        """False when ``msg`` claims more than its sender was issued (``replay.senders``): counted, logged,
+        and, when the verdict is final, its sender process is refused; a new self-play row is also charged
+        to its sender's fair share."""
+        self._poll_learner()
+        verdict = self.senders.verdict(msg)
+        duplicate = self.delivery.classify(msg.actor, msg.incarnation, msg.seq, msg.boot) == DUPLICATE
+        if verdict is None and not duplicate and not msg.transition.expert:
+            verdict = self.senders.fair_share(msg.actor, time.monotonic())
+        if verdict is None:
+            return True
+        self._reject(msg.actor, verdict.reason, verdict.detail)
+        if verdict.final:
+            refused[(msg.actor, msg.incarnation, msg.boot)] = f"the replay refused it: {verdict.detail}"
+        return False
+
+    def _poll_learner(self) -> None:
+        """Take the learner's newest reported weights version (its stats), the bound of policy versions."""
+        data = self.learner_stats.take()
+        if data is None:
+            return
+        try:
+            st = decode_stats(data)
+        except WireError:
+            return
+        version = st.data.get(LearnerStat.VERSION)
+        whole = isinstance(version, int) and not isinstance(version, bool)
+        if st.role == "learner" and whole and version >= 0:
+            self.senders.learner_reported(version)
+
+    def _classify_round(self, items: list[tuple[str, bytes]], new: list, acks: dict, refused: dict) -> None:
+        """Validate and classify one round's messages: the new ones go to ``new`` (accepted tentatively),
+        the seqs to acknowledge to ``acks``, the refused sender processes to ``refused``."""
         for key, data in items:
             sender = Keys.last_chunk(key)
-            refused = self.admission.admit(sender, len(data))
-            if refused:
-                self._reject(sender, "rate_limited", refused)
+            refusal = self.admission.admit(sender, len(data))
+            if refusal:
+                self._reject(sender, "rate_limited", refusal)
                 continue
             try:
                 msg = decode_transition(data, self.spec, keep_half=True)
@@ -280,29 +371,80 @@ class ReplayService(Service):
                     sender, "actor_mismatch", f"field 'actor' is {msg.actor!r} but the key names {sender!r}"
                 )
                 continue
-            status = self.delivery.classify(msg.actor, msg.incarnation, msg.seq)
-            if status == STALE:
-                self._reject(
-                    sender, "stale_incarnation", f"incarnation {msg.incarnation} is older than the current"
-                )
+            if not self._vetted(msg, refused):
+                continue
+            status = self.delivery.classify(msg.actor, msg.incarnation, msg.seq, msg.boot)
+            if status in (STALE, REUSED):
+                self._refuse(msg, status, refused)
                 continue
             if status == DUPLICATE:
                 self.duplicates += 1
             else:
-                self._store(msg, data, persist=True)
-            acks[(msg.actor, msg.incarnation)].append(msg.seq)
-        self.episodes.sync()
-        for lg in self.logs:
-            lg.sync()
+                self.delivery.accept(msg.actor, msg.incarnation, msg.seq, msg.boot)
+                new.append((msg, data, status == NEW_INCARNATION))
+            acks[(msg.actor, msg.incarnation, msg.boot)].append(msg.seq)
+
+    def _persist(self, new: list[tuple[TransitionMessage, bytes, bool]]) -> bool:
+        """Append the round's new transitions (and episode records) and fsync; False (and every log cut
+        back to its last durable byte) if the storage folder refused a write."""
+        try:
+            for msg, raw, _ in new:
+                code = EXPERT if msg.transition.expert else SELFPLAY
+                if code == SELFPLAY and msg.outcome is not None:
+                    self._record_episode(msg)
+                self.logs[code].append(raw)
+            self.episodes.sync()
+            for lg in self.logs:
+                lg.sync()
+        except OSError as exc:
+            for lg in self.logs:
+                lg.abort()
+            self._write_failed(exc)
+            return False
+        return True
+
+    def _write_failed(self, exc: OSError) -> None:
+        reason = _oserror(exc)
+        if not self.storage_error:
+            log.error(
+                "replay: cannot write to %s: %s; acknowledging nothing until a write succeeds (the actors "
+                "keep their transitions and resend them), retried with every ingest round",
+                self.storage_dir,
+                reason,
+            )
+        self.storage_error = reason
+        self.write_failures += 1
+
+    def ingest(self, items: list[tuple[str, bytes]]) -> Round:
+        """One ingest round: the seqs to acknowledge (all durable: logs synced) and the refusals to send.
+        A round whose write fails is undone and acknowledges nothing (module docstring)."""
+        acks: dict[tuple[str, int, int | None], list[int]] = defaultdict(list)
+        refused: dict[tuple[str, int, int | None], str] = {}
+        new: list[tuple[TransitionMessage, bytes, bool]] = []
+        opened = self._open_logs()
+        self.delivery.begin()
+        self._classify_round(items, new, acks, refused)
+        if not (opened and self._persist(new)):
+            self.delivery.rollback()
+            return Round({}, refused)
+        self.delivery.commit()
+        if self.storage_error:
+            log.warning("replay: %s takes writes again; acknowledging again", self.storage_dir)
+            self.storage_error = ""
+        for msg, _, new_incarnation in new:
+            self._insert(msg, new_incarnation, live=True)
+        for lg in self.logs:  # a roll that fails: this round is durable already, the next one starts it
             if lg.needs_roll:
-                lg.start(self._header())
+                self._start_segment(lg)
         self.logs[SELFPLAY].prune(self.storage.selfplay.capacity)
-        return acks
+        return Round(dict(acks), refused)
 
     def _ingest_round(self, first: tuple[str, bytes], sub: QueueSubscriber) -> None:
-        acks = self.ingest([first, *sub.drain(INGEST_ROUND - 1)])
-        for (actor, incarnation), seqs in acks.items():
-            self.session.put(self.keys.acks(actor), encode_ack(actor, incarnation, seqs))
+        answer = self.ingest([first, *sub.drain(INGEST_ROUND - 1)])
+        for (actor, incarnation, boot), seqs in answer.acks.items():
+            self.session.put(self.keys.acks(actor), encode_ack(actor, incarnation, seqs, boot=boot))
+        for (actor, incarnation, boot), reason in answer.refused.items():
+            self.session.put(self.keys.acks(actor), encode_ack(actor, incarnation, [], reason, boot))
         self._update_flow()
 
     def _ingest_loop(self, sub: QueueSubscriber) -> None:
@@ -388,6 +530,8 @@ class ReplayService(Service):
             ReplayStat.LOG_DAMAGE: self._per_log(lambda lg: len(lg.damage)),
             ReplayStat.LOG_TORN: self._per_log(lambda lg: lg.cut),
             ReplayStat.LOG_MISSING: self._per_log(lambda lg: len(lg.missing)),
+            ReplayStat.STORAGE_ERROR: self.storage_error,
+            ReplayStat.WRITE_FAILURES: self.write_failures,
         }
 
     def _per_log(self, count: Callable[[SegmentLog], int]) -> dict[str, int]:

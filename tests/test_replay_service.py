@@ -2,12 +2,18 @@
 
 - publishers with drops and duplicates injected: every transition ends up in the table exactly once;
 - kill -9 of the replay mid-stream and a restart: every acknowledged transition is back exactly once;
-- a rogue publisher's malformed messages are rejected and counted, the service and its data stay intact.
+- a rogue publisher's malformed messages are rejected and counted, the service and its data stay intact;
+- the two ways acknowledged transitions were lost (issue 23): an actor id restarted with the same explicit
+  incarnation, and a restart after a newer incarnation's expert rows and an older one's self-play rows;
+- a second replay on the same storage folder refuses to start, in one line naming the holder's pid;
+- a full disk (a real 2 MiB tmpfs, where the test may mount one): nothing is acknowledged that is not
+  stored, the replay stays up and says so in its log and stats, and resumes by itself once there is space.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import subprocess
 import sys
 import time
@@ -16,10 +22,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from conftest import free_port
+from conftest import episode, free_port, run_cli
 
 from actor.outbox import TransitionSender
 from common.config import TransportConfig, load_config
+from common.errors import Asrse3Error
 from common.keys import Keys
 from common.transition import Observation, Transition
 from common.transport import DataPublisher, Faults, QueueSubscriber, open_session
@@ -42,7 +49,7 @@ def height(seq: int) -> float:
     return 0.0005 * (seq % 400)
 
 
-def synthetic(actor_idx: int, seq: int) -> Transition:
+def synthetic(actor_idx: int, seq: int, expert: bool = False) -> Transition:
     """Transition ``seq`` of an actor; its identity is in the action, its obs/next_obs in the heights."""
 
     def obs(s: int) -> Observation:
@@ -54,7 +61,7 @@ def synthetic(actor_idx: int, seq: int) -> Transition:
 
     action = np.array([seq % 90, seq // 90, actor_idx], dtype=np.int64)
     done = seq % EPISODE == EPISODE - 1
-    return Transition(obs(seq), action, float(done), done, obs(seq + 1), EPISODE - seq % EPISODE, False)
+    return Transition(obs(seq), action, float(done), done, obs(seq + 1), EPISODE - seq % EPISODE, expert)
 
 
 def publish(
@@ -81,12 +88,12 @@ class Replay:
     Peer mode listening on ``port`` by default; with ``router_port`` all three are clients of that router.
     """
 
-    def __init__(self, tmp: Path, router_port: int | None = None) -> None:
+    def __init__(self, tmp: Path, router_port: int | None = None, storage: Path | None = None) -> None:
         self.port = router_port or free_port()
         self.mode = "client" if router_port else "peer"
         self.run = f"t{self.port}"
         self.keys = Keys(self.run)
-        self.storage = tmp / "replay"
+        self.storage = storage or tmp / "replay"
         self.config = tmp / "run.yaml"
         endpoint = f"tcp/127.0.0.1:{self.port}"
         transport = {"mode": "client", "connect": [endpoint]} if router_port else {"listen": [endpoint]}
@@ -265,9 +272,6 @@ def test_rogue_messages_are_rejected_and_counted(replay):
     text = replay.log.read_text()
     assert "from 'rogue'" in text and "NaN or infinite" in text and "out of range" in text
     check_batch(replay, {0: 40})
-    procs, out = start_publishers(replay, [10], faults=(0.0, 0.0))  # a new incarnation would be 1 again:
-    assert finish(procs, out)[0][1]  # the same ids are duplicates, acked and not stored twice
-    assert replay.stats()["sizes"]["selfplay"] == 40
 
 
 def test_through_a_router_in_client_mode(tmp_path):
@@ -291,3 +295,125 @@ def test_through_a_router_in_client_mode(tmp_path):
         replay.close()
         router.terminate()
         assert router.wait(timeout=20) == 0
+
+
+def _sender(replay: Replay, incarnation: int) -> TransitionSender:
+    """An in-process sender for ``actor0`` on the test's session (what an actor process runs)."""
+    return TransitionSender(
+        replay.session, replay.keys, "actor0", incarnation, outbox_size=64, resend_seconds=0.3
+    )
+
+
+def _send(sender: TransitionSender, seqs: range, expert: bool = False) -> None:
+    for s in seqs:
+        sender.send(synthetic(0, s, expert), episode=s // EPISODE, t=s % EPISODE)
+
+
+def test_the_same_explicit_incarnation_twice_is_refused_not_acked_as_duplicates(replay):
+    first = _sender(replay, 7)
+    _send(first, range(20))
+    assert first.flush(30.0)
+    first.close()
+    second = _sender(replay, 7)  # a new process given the same --incarnation: its seqs start at 0 again
+    refusal = ""
+    try:
+        _send(second, range(20, 40))  # other transitions than the first process sent
+        second.flush(10.0)
+    except Asrse3Error as exc:
+        refusal = str(exc)
+    acked = first.outbox.acked + second.outbox.acked
+    second.close()
+    stored = replay.stats()["sizes"]["selfplay"]
+    assert stored == acked == 20, f"{acked} acknowledged, {stored} stored"
+    assert "incarnation 7" in refusal and "last one seen" in refusal and "\n" not in refusal, refusal
+
+
+def test_a_restart_after_newer_expert_rows_and_older_selfplay_rows_loses_nothing(replay):
+    older = _sender(replay, 1)
+    _send(older, range(30))  # self-play rows of incarnation 1
+    assert older.flush(30.0)
+    older.close()
+    newer = _sender(replay, 2)
+    _send(newer, range(10), expert=True)  # expert rows of incarnation 2 (restored first)
+    assert newer.flush(30.0)
+    replay.kill()
+    replay.start()
+    _send(newer, range(10, 30), expert=True)
+    assert newer.flush(30.0)
+    acked = newer.outbox.acked
+    newer.close()
+    sizes = replay.stats()["sizes"]
+    assert sizes == {"expert": acked, "selfplay": 30}, f"{acked} expert rows acknowledged, stored {sizes}"
+
+
+def test_a_second_replay_on_the_same_storage_refuses_in_one_line(replay):
+    holder = replay.proc.pid
+    cfg = replay.config.read_text().replace(str(replay.port), str(free_port()))
+    other = replay.config.with_name("other.yaml")
+    other.write_text(cfg)
+    done = run_cli("replay", "--config", str(other), timeout=60)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1, done.stderr[-2000:]
+    assert f"in use by another replay (pid {holder} on" in lines[0] and str(replay.storage) in lines[0]
+    replay.kill()  # kill -9: the kernel drops the lock, a new replay starts at once
+    replay.start()
+
+
+def _fill(folder: Path) -> Path:
+    """A file that takes every free byte of ``folder``'s file system."""
+    filler = folder / "filler"
+    with filler.open("wb", buffering=0) as f:
+        try:
+            while True:
+                f.write(b"\0" * 65536)
+        except OSError:
+            pass
+        try:
+            while True:
+                f.write(b"\0" * 512)
+        except OSError:
+            pass
+    return filler
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 2 MiB tmpfs mounted at ``tmp_path/small`` (skipped where this test may not mount one)."""
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    cmd = ["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)]
+    if os.geteuid() != 0 or subprocess.run(cmd, capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here (needs root); the disk-full test needs one")
+    yield mnt
+    subprocess.run(["umount", "-l", str(mnt)], check=True)
+
+
+def test_disk_full_stops_acks_keeps_the_replay_up_and_resumes_by_itself(tmp_path, small_disk):
+    replay = Replay(tmp_path, storage=small_disk / "replay")
+    try:
+        replay.start()
+        sender = _sender(replay, 1)
+        rng = np.random.default_rng(0)
+        steps = [tr for _ in range(4) for tr in episode(rng, 10, spec=SPEC)]  # random heights: ~16 KB each
+        for i, tr in enumerate(steps[:10]):
+            sender.send(tr, episode=i // 10, t=i % 10)
+        assert sender.flush(30.0)
+        filler = _fill(small_disk)
+        for i, tr in enumerate(steps[10:], start=10):
+            sender.send(tr, episode=i // 10, t=i % 10)
+        assert not sender.flush(4.0)
+        stats = replay.stats()
+        assert "No space left on device" in stats["storage_error"] and stats["write_failures"] > 0
+        assert stats["sizes"]["selfplay"] == sender.outbox.acked < 40 and replay.proc.poll() is None
+        filler.unlink()  # space is back: the outbox's resends are stored and acknowledged
+        assert sender.flush(60.0)
+        stats = replay.stats()
+        assert stats["storage_error"] == "" and stats["sizes"]["selfplay"] == 40
+        sender.close()
+        text = replay.log.read_text()
+        assert text.count("cannot write to") == 1 and "takes writes again" in text, text[-3000:]
+        replay.kill()
+        replay.start()
+        assert replay.stats()["sizes"]["selfplay"] == 40
+    finally:
+        replay.close()
