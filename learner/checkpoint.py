@@ -11,6 +11,10 @@ The header is readable without torch and without loading tensors (``read_header`
 a checkpoint holds cheaply. ``save_checkpoint`` writes a temporary file in the same folder, fsyncs it,
 renames it over the target and fsyncs the folder: a crash leaves either the old or the new checkpoint,
 never a torn one. Every problem on reading raises ``CheckpointError`` naming the file and what is wrong.
+
+A run folder's checkpoint that cannot be read (a truncated or corrupt ``learner.ckpt``) is never overwritten
+silently: a learner started without ``--resume`` refuses in one line (``refuse_unreadable``) instead of
+training from step 0 and replacing it; the operator moves it away (or restores a good copy and resumes).
 """
 
 from __future__ import annotations
@@ -137,8 +141,8 @@ def _from_header(path: Path, header: dict[str, Any]) -> Checkpoint:
     )
 
 
-def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> Checkpoint:
-    """Read and verify a whole checkpoint (header, payload length and checksum, tensors)."""
+def _verified_payload(path: str | Path) -> tuple[Path, dict[str, Any], bytes]:
+    """The header and payload of a checkpoint whose length and checksum are right (tensors not loaded)."""
     path = _require_file(path)
     with open(path, "rb") as f:
         header, _ = _read_preamble_and_header(f, path)
@@ -152,6 +156,27 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         )
     if zlib.crc32(payload) != int(header["payload_crc"]):
         raise CheckpointError(f"checkpoint '{path}': payload checksum mismatch (corrupt file)")
+    return path, header, payload
+
+
+def refuse_unreadable(path: str | Path, resume: str | Path | None) -> None:
+    """Refuse (``CheckpointError``, one line) to start a learner that would overwrite the unreadable
+    checkpoint ``path`` (module docstring); resuming from ``path`` itself reports its damage when it loads."""
+    path = Path(path)
+    if not path.is_file() or (resume and Path(resume).resolve() == path.resolve()):
+        return
+    try:
+        _verified_payload(path)
+    except CheckpointError as exc:
+        raise CheckpointError(
+            f"{exc}; this learner would overwrite it: move it away to start afresh, or restore a good copy "
+            "and --resume it"
+        ) from exc
+
+
+def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> Checkpoint:
+    """Read and verify a whole checkpoint (header, payload length and checksum, tensors)."""
+    path, header, payload = _verified_payload(path)
     try:
         body = torch.load(io.BytesIO(payload), map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises several unrelated types on a bad pickle

@@ -161,3 +161,24 @@ def test_wrong_file_type_is_refused(tmp_path):
     text.write_text("this is not a checkpoint at all, just some text\n")
     with pytest.raises(CheckpointError, match="not a learner checkpoint"):
         read_header(text)
+
+
+def test_a_learner_without_resume_refuses_to_overwrite_an_unreadable_checkpoint(trained, tmp_path):
+    """Issue 23: a truncated learner.ckpt was replaced by a run from step 0; now the learner refuses in one
+    line and the file stays as it was."""
+    from conftest import run_cli
+
+    from common.rundir import RunDir
+
+    cfg, agent = trained
+    ckpt = RunDir(tmp_path).checkpoint
+    save_checkpoint(ckpt, cfg, agent.state_dict(), {"step": 831})
+    with ckpt.open("r+b") as f:
+        f.truncate(ckpt.stat().st_size - 100)
+    before = ckpt.read_bytes()
+    sets = [a for s in (*TINY, "transport.listen=[tcp/127.0.0.1:0]") for a in ("--set", s)]
+    done = run_cli("learner", "--run-dir", str(tmp_path), *sets, timeout=120)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1, done.stderr[-2000:]
+    assert "is truncated" in lines[0] and "would overwrite it" in lines[0] and str(ckpt) in lines[0]
+    assert ckpt.read_bytes() == before
