@@ -7,6 +7,10 @@ achieved FLOP/s against a matmul peak measured in the same run; writes JSON to `
     python bench/train_step.py                       # quick CPU subset (x-y-θ, compact, width 0.125)
     python bench/train_step.py --device cuda --all   # every combination on a GPU
     python bench/train_step.py --reprs asrse3-xyt,fcn-xyt --algos sdqfd --sizes paper --width 1
+    python bench/train_step.py --algos sdqfd --reprs asrse3-xyt --width 0.25 --set model.canvas=128
+
+``--threads 0`` (the default) takes the learner's own rule (``learner.optim.learner_threads`` with the actors
+not playing, as in pretraining: every core of this process).
 
 Timings taken on a shared machine are noisy; compare ratios from one run.
 """
@@ -27,6 +31,7 @@ from common.config import Config, load_config
 from common.transition import TransitionBatch, in_hand_channels
 from learner.agent import Agent
 from learner.networks import parameter_count
+from learner.optim import learner_threads
 
 ALGOS = ("sdqfd", "dqfd", "adet", "dqn", "bc")
 REPRS = ("asrse3-xyt", "asrse3-6dof", "fcn-xyt")
@@ -130,7 +135,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--warmup", type=int, default=0, help="default 3 on CUDA, 1 on CPU")
     p.add_argument("--steps", type=int, default=0, help="timed steps (default 10 on CUDA, 2 on CPU)")
-    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    p.add_argument(
+        "--threads", type=int, default=0, help="torch intra-op threads (0: the learner's pretraining rule)"
+    )
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)"
+    )
     p.add_argument("--out", default=str(OUT))
     args = p.parse_args(argv)
     cuda = args.device == "cuda"
@@ -175,6 +185,7 @@ def bench_grid(args: argparse.Namespace, peaks: dict[str, float]) -> list[dict]:
                         f"learner.device={args.device}",
                         f"learner.precision={prec}",
                         f"learner.batch_size={args.batch}",
+                        *args.set,
                     ]
                     # the FCN also times its eight-θ baseline path in the same run
                     variants = [(rep, False)] + ([("fcn-xyt-8θ", True)] if rep == "fcn-xyt" else [])
@@ -206,8 +217,8 @@ def fcn_ratios(rows: list[dict], fcn_size: str) -> list[dict]:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    threads = args.threads or learner_threads(load_config(None, args.set), actors_busy=False)
+    torch.set_num_threads(threads)
     info = print_machine()
     n = 4096 if args.device == "cuda" else 1024
     peaks = {}
@@ -216,7 +227,8 @@ def main(argv: list[str] | None = None) -> int:
         peaks[prec] = matmul_peak(torch.device(args.device), dtype, n)
     print("# matmul peak " + ", ".join(f"{k} {v / 1e12:.2f} TFLOP/s" for k, v in peaks.items()))
     print(
-        f"# batch {args.batch}, width {args.width}, warmup {args.warmup}, timed steps {args.steps} (median)"
+        f"# batch {args.batch}, width {args.width}, warmup {args.warmup}, timed steps {args.steps} (median), "
+        f"{threads} threads, overrides {args.set}"
     )
     print(
         f"{'repr':<12} {'size':<8} {'algo':<6} {'prec':<5} {'s/step':>9} {'GFLOP':>9} {'TFLOP/s':>8} {'%peak':>6}"
@@ -228,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
         for q in ratios:
             print(f"  {q['algo']:<6} {q['size']:<8} {q['precision']:<5} {q['fcn_over_asrse3']:.2f}")
     path = Path(args.out) / f"train_step-{args.device}-{time.strftime('%Y%m%d-%H%M%S')}.json"
-    write_json(path, {"matmul_peak_flops": peaks, "batch": args.batch, "rows": rows, "ratios": ratios}, info)
+    result = {"matmul_peak_flops": peaks, "batch": args.batch, "threads": threads, "overrides": args.set}
+    write_json(path, result | {"rows": rows, "ratios": ratios}, info)
     return 0
 
 

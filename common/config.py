@@ -93,6 +93,9 @@ class ModelConfig:
     # the 6-DOF crops (×300, to match the voxel counts); unscaled x-y-θ crops (0–0.03) left θ at chance in
     # our 2s pretraining, ×300 learns it. 1.0 gives the paper text's unscaled input.
     xyt_crop_scale: float = 300.0
+    # Side of the zero-padded square canvas of q1 (a multiple of 16 holding env.heightmap_size); 0: the paper's 128
+    # for size paper and the FCN (which rotates it), the smallest multiple of 16 for compact (96: 0.56x the work)
+    canvas: int = 0
 
 
 @dataclass
@@ -129,7 +132,10 @@ class LearnerConfig:
     weights_every: int = 100  # updates between weight broadcasts to the actors
     checkpoint_seconds: float = 300.0  # s between learner checkpoints (and one at the end)
     prefetch: int = 2  # batches requested ahead of the update that needs them
-    threads: int = 0  # torch intra-op threads; 0 leaves torch's default
+    # torch intra-op threads; 0: auto (learner.optim.learner_threads): every core of this process in pretraining
+    # and while the replay holds the actors, the cores minus host_actors + inference.servers in self-play (>= 1)
+    threads: int = 0
+    host_actors: int = -1  # actors sharing this learner's cores (threads auto); -1: actor.count
 
 
 @dataclass

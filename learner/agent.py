@@ -14,7 +14,7 @@ e(s) from q1; g (holding) selects the pick or place head of every level.
 from __future__ import annotations
 
 import copy
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -374,20 +374,35 @@ class Agent(Checkpointed, QActing):
     def _targets(self, t: dict[str, torch.Tensor]) -> list[torch.Tensor]:
         gamma, n_levels = self.cfg.agent.gamma, len(self.nets.spec.levels)
         if self.cfg.agent.target == "nstep":
-            # the max over s' ranges over the allowed actions only
-            mask = self._mask(t["next_hm"], t["next_g"])
-            _, qs = greedy_chain(
-                self.target, self.encoder, t["next_hm"], t["next_ih"], t["next_g"], mask=mask
-            )
-            return [bootstrap(t["reward"], t["done"], qs[-1].float().amax(dim=1), gamma)] * n_levels
+            return [
+                bootstrap(t["reward"], t["done"], self._next_value(t, self._target_chain), gamma)
+            ] * n_levels
         inner = []
         if n_levels > 1:
             qs = evaluate_chain(self.target, self.encoder, t["hm"], t["ih"], t["g"], t["action"])
             inner = [q.float().amax(dim=1) for q in qs[1:]]
-        q1_next, _ = self.target.q1(t["next_hm"], t["next_ih"])
-        q1_next = mask_q(select_head(q1_next, t["next_g"]).float(), self._mask(t["next_hm"], t["next_g"]))
-        q1_next_max = q1_next.amax(dim=1)
-        return one_step_targets(inner, t["reward"], t["done"], q1_next_max, gamma)
+        v = self._next_value(t, self._target_q1)
+        return one_step_targets(inner, t["reward"], t["done"], v, gamma)
+
+    def _target_chain(self, hm: torch.Tensor, ih: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """The target nets' last-level Q along their greedy chain (the max over s' ranges over the allowed
+        actions only)."""
+        return greedy_chain(self.target, self.encoder, hm, ih, g, mask=self._mask(hm, g))[1][-1]
+
+    def _target_q1(self, hm: torch.Tensor, ih: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """The target q1 of the selected head, masked to the allowed actions."""
+        return mask_q(select_head(self.target.q1(hm, ih)[0], g).float(), self._mask(hm, g))
+
+    def _next_value(self, t: dict[str, torch.Tensor], q_next: Callable[..., torch.Tensor]) -> torch.Tensor:
+        """max_a of ``q_next(next_hm, next_ih, next_g)`` (the target nets' last-level Q of s', masked to the
+        allowed actions) on the rows that bootstrap, 0 on ``done`` rows: their target is the reward alone,
+        so the target nets never run on a terminal s' (same targets, fewer rows)."""
+        live = torch.nonzero(~t["done"].bool()).squeeze(1)
+        value = torch.zeros(t["done"].shape[0], device=self.device)
+        if len(live):
+            q = q_next(t["next_hm"][live], t["next_ih"][live], t["next_g"][live])
+            value = value.index_put((live,), q.float().amax(dim=1))
+        return value
 
     def _fcn_q1(self, t: dict[str, torch.Tensor], read_all: np.ndarray) -> torch.Tensor:
         """FCN's q1 for the loss, (B, 2, 8·H·W): all eight θ maps on the ``read_all`` rows (the expert rows an

@@ -22,7 +22,8 @@ from common.actions import grid_from_config
 from common.config import Config
 from common.transition import in_hand_channels
 
-PAD_SIZE = 128  # the heightmap is zero-padded to 128×128 before q1 (paper appendix A)
+PAD_SIZE = 128  # the paper's q1 canvas: the heightmap is zero-padded to 128×128 (paper appendix A)
+CANVAS_STEP = 16  # q1 pools four times by 2: a canvas side is a multiple of 16
 ARCH_VERSION = 1  # bump when a change below alters the weights' meaning
 
 
@@ -39,6 +40,7 @@ class NetSpec:
     levels: tuple[int, ...]  # partial-action sizes a1..a_n (FCN: one level of 8·H·W)
     xyt_crop_scale: float  # input scaling of the x-y-θ q2 image; weights trained with another are wrong
     version: int = ARCH_VERSION
+    canvas: int = PAD_SIZE  # side of q1's zero-padded canvas (``model.canvas``; hashed only when not 128)
 
     @property
     def head_image_channels(self) -> tuple[int, ...]:
@@ -58,6 +60,7 @@ def net_spec(cfg: Config) -> NetSpec:
     if cfg.model.width <= 0:
         raise ValueError(f"model.width must be positive, got {cfg.model.width}")
     return NetSpec(
+        canvas=q1_canvas(cfg),
         architecture=cfg.model.architecture,
         action_space=cfg.env.action_space,
         size=cfg.model.size,
@@ -69,10 +72,36 @@ def net_spec(cfg: Config) -> NetSpec:
     )
 
 
+def q1_canvas(cfg: Config) -> int:
+    """q1's canvas side: ``model.canvas``, or for 0 the paper's 128 (size paper, and the FCN, whose rotated
+    heightmap needs the 128 square's corners) and for the compact ASRSE3 net the smallest multiple of 16
+    holding the heightmap (96 for 90: 0.56× the convolution work of 128, measured to learn as well)."""
+    side, hm = cfg.model.canvas, cfg.env.heightmap_size
+    if side == 0:
+        if cfg.model.size == "paper" or cfg.model.architecture == "fcn":
+            return PAD_SIZE
+        return -(-hm // CANVAS_STEP) * CANVAS_STEP
+    if side < hm or side % CANVAS_STEP:
+        raise ValueError(
+            f"model.canvas must be 0 or a multiple of {CANVAS_STEP} of at least env.heightmap_size ({hm}), "
+            f"got {side}"
+        )
+    if side != PAD_SIZE and (cfg.model.size == "paper" or cfg.model.architecture == "fcn"):
+        raise ValueError(
+            f"model.canvas {side}: size paper (heads flatten the 8×8 bottleneck) and the FCN (rotations) need "
+            f"{PAD_SIZE}; set model.canvas=0 or {PAD_SIZE}"
+        )
+    return side
+
+
 def qnet_arch(cfg: Config) -> str:
-    """A stable 16-hex-digit hash of the Q networks' config (architecture, size, width, action space, C_h);
-    ``learner.algorithms.arch_hash`` is the hash of whichever algorithm ``cfg`` runs."""
-    blob = json.dumps(asdict(net_spec(cfg)), sort_keys=True).encode()
+    """A stable 16-hex-digit hash of the Q networks' config (architecture, size, width, action space, C_h,
+    canvas); ``learner.algorithms.arch_hash`` is the hash of whichever algorithm ``cfg`` runs. The 128 canvas
+    hashes as before the canvas existed, so those hashes and checkpoints stay valid."""
+    spec = asdict(net_spec(cfg))
+    if spec["canvas"] == PAD_SIZE:
+        del spec["canvas"]
+    blob = json.dumps(spec, sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
 
 
@@ -131,10 +160,12 @@ class FP32Head(nn.Module):
 
 
 class UNetQ1(nn.Module):
-    """q1: residual U-Net over the padded heightmap with the in-hand image fused at the 8×8 bottleneck.
+    """q1: residual U-Net over the padded heightmap with the in-hand image fused at the bottleneck.
 
-    ``forward(heightmap (B,1,128,128), in_hand (B,C_h,24,24))`` → (Q-map (B,2,128,128) [pick, place], e(s)
-    (B,256·w,8,8)). e(s) is not detached: q2..q5 losses train this encoder too (as in the reference).
+    ``forward(heightmap (B,1,C,C), in_hand (B,C_h,24,24))`` → (Q-map (B,2,C,C) [pick, place], e(s)
+    (B,256·w,C/16,C/16)) for a canvas side C (128: the paper's 8×8 bottleneck; on a smaller canvas the 8×8
+    in-hand features are average-pooled to the bottleneck's size). e(s) is not detached: q2..q5 losses train
+    this encoder too (as in the reference).
     """
 
     def __init__(self, in_hand_channels: int, width: float) -> None:
@@ -159,7 +190,10 @@ class UNetQ1(nn.Module):
         for block in self.down:
             skips.append(block(F.max_pool2d(skips[-1], 2)))
         x = self.bottleneck(skips.pop())
-        e = self.fuse(torch.cat([x, self.in_hand(in_hand)], dim=1))
+        hand = self.in_hand(in_hand)
+        if hand.shape[-2:] != x.shape[-2:]:
+            hand = F.adaptive_avg_pool2d(hand, x.shape[-2:])
+        e = self.fuse(torch.cat([x, hand], dim=1))
         x = e
         for block in self.up:
             skip = skips.pop()
@@ -268,13 +302,15 @@ class QNetworks(nn.Module):
         return self
 
     def pad(self, heightmap: torch.Tensor) -> torch.Tensor:
-        """(B, H, W) → (B, 1, 128, 128), zero-padded symmetrically."""
-        lo = (PAD_SIZE - heightmap.shape[-1]) // 2
-        hi = PAD_SIZE - heightmap.shape[-1] - lo
+        """(B, H, W) → (B, 1, C, C) for the canvas side C, zero-padded symmetrically (pixel (i, j) lands at
+        (i + lo, j + lo), lo = (C − H) // 2, where ``unpad`` reads it back)."""
+        lo = (self.spec.canvas - heightmap.shape[-1]) // 2
+        hi = self.spec.canvas - heightmap.shape[-1] - lo
         return F.pad(heightmap[:, None], (lo, hi, lo, hi))
 
     def unpad(self, q: torch.Tensor) -> torch.Tensor:
-        lo = (PAD_SIZE - self.spec.heightmap_size) // 2
+        """The canvas maps (…, C, C) cropped back to the heightmap's (…, H, W) action grid."""
+        lo = (self.spec.canvas - self.spec.heightmap_size) // 2
         return q[..., lo : lo + self.spec.heightmap_size, lo : lo + self.spec.heightmap_size]
 
     def q1(

@@ -5,16 +5,24 @@ clamping. Precision ``auto`` means plain fp32 on CUDA, as the paper trained, and
 the CPU computes bf16 natively (AVX-512 BW/VL/DQ or AMX on x86: measured 2.9× faster than fp32 on such a Xeon) and
 fp32 where it does not (an AVX2-only CPU emulates bf16 and runs slower than fp32); ``bf16`` selects autocast
 on either. The Q outputs and every loss stay in fp32.
+
+Threads (``learner.threads``, 0 = auto): the learner takes every core the actors are not using. In
+pretraining the actors wait for self-play weights and while the replay's rate limiter holds them they wait
+for the learner, so the learner takes every core this process may run on (``os.sched_getaffinity``); while
+they play it leaves one core to each actor and inference server on its host (``learner.host_actors``,
+default ``actor.count``, + ``inference.servers``) and keeps at least one. ``apply_threads`` is called
+between updates and changes torch's intra-op count only when the choice changes.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
 
 import torch
 from torch import nn
 
-from common.config import ConfigError
+from common.config import Config, ConfigError
 
 
 def resolve_device(device: str) -> torch.device:
@@ -63,3 +71,31 @@ def make_optimizers(nets: nn.ModuleList, lr: float, weight_decay: float) -> list
 def clamp_gradients(nets: nn.Module, limit: float) -> None:
     """Clamp every gradient element to [−limit, limit] (the reference's ``param.grad.data.clamp_(-1, 1)``)."""
     torch.nn.utils.clip_grad_value_(nets.parameters(), limit)
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on (its affinity mask, which a container's cpuset narrows)."""
+    return len(os.sched_getaffinity(0))
+
+
+def learner_threads(cfg: Config, actors_busy: bool, cores: int | None = None) -> int:
+    """The learner's torch thread count (module docstring): ``learner.threads`` when positive; else all
+    ``cores`` while the actors are not playing (pretraining, held by the rate limiter), otherwise the cores
+    minus the actors and inference servers sharing this host, at least 1."""
+    if cfg.learner.threads > 0:
+        return cfg.learner.threads
+    if cfg.learner.threads < 0:
+        raise ConfigError(f"learner.threads must be 0 (auto) or positive, got {cfg.learner.threads}")
+    cores = available_cores() if cores is None else cores
+    if not actors_busy:
+        return cores
+    actors = cfg.actor.count if cfg.learner.host_actors < 0 else cfg.learner.host_actors
+    return max(1, cores - actors - cfg.inference.servers)
+
+
+def apply_threads(cfg: Config, actors_busy: bool) -> int:
+    """Set torch's intra-op threads to ``learner_threads`` (only when that changes it); returns the count."""
+    n = learner_threads(cfg, actors_busy)
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+    return n

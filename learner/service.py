@@ -14,7 +14,9 @@ makes the prefetch thread wait, so the learner slows instead of oversampling), `
   ends and at the end);
 - every ``STATS_SECONDS`` publish ``stats/learner/0``: loss terms, TD error, steps/s, samples/s, policy lag
   (newest published version − the policy version of the self-play rows in the batch), replay retries;
-- log the loss terms and TD error to Rerun (``common.viz``; asynchronous, so it does not slow the loop).
+- log the loss terms and TD error to Rerun (``common.viz``; asynchronous, so it does not slow the loop);
+- before every step, choose torch's thread count (``learner.optim``, ``learner.threads`` 0): every core in
+  pretraining and while the replay's ``flow`` holds the actors, the cores the actors leave while they play.
 
 Each step is ``learner.training.Trainer.train_step`` (the one pretraining uses); the cadences (stats,
 checkpoint, weights) are ``common.runtime.Periodic`` timers declared once, in the constructor. It holds the
@@ -38,6 +40,7 @@ import zenoh
 
 from common.actions import grid_from_config
 from common.config import Config
+from common.flow import FlowGate
 from common.keys import Keys
 from common.rundir import RunDir
 from common.runtime import Periodic, RoleRuntime, Service, Stop
@@ -48,6 +51,7 @@ from common.wire import SELFPLAY_TABLE, BatchMessage, WireSpec, encode_weights
 from learner.algorithms import make_agent
 from learner.batches import Prefetcher, ReplayBatches
 from learner.checkpoint import load_checkpoint, restore_rng, save_checkpoint
+from learner.optim import apply_threads
 from learner.training import Trainer, configure_torch
 from learner.versions import VersionCounter, run_identity
 
@@ -134,6 +138,7 @@ class LearnerService(Service):
         stop: Stop | None = None,
     ) -> None:
         configure_torch(cfg)
+        self.threads = torch.get_num_threads()  # set again before every step (``apply_threads``)
         self.cfg, lc = cfg, cfg.learner
         self.run_dir = (run_dir if isinstance(run_dir, RunDir) else RunDir(run_dir)).create()
         self.checkpoint_path = self.run_dir.checkpoint
@@ -161,6 +166,8 @@ class LearnerService(Service):
                 WeightsServer(rt.session, rt.keys, self.agent.arch, cfg.transport.zstd, bf16)
             )
             self.weights.run = run_identity(self.run_dir.root, cfg.run.name)
+            # the replay's hold/go to the actors: held actors leave their cores to the learner
+            self.flow = rt.enter(FlowGate(rt.session, rt.keys, "learner"))
             rt.announce()
         self.stats_timer = Periodic(STATS_SECONDS)
         self.weights_timer = Periodic(lc.weights_every, clock=lambda: self.agent.step)
@@ -243,12 +250,20 @@ class LearnerService(Service):
         self.runtime.publish_stats(self._stats(steps_per_s))
         window[:] = [self.agent.step, now]
 
+    def apply_threads(self) -> int:
+        """Set torch's threads for the next step (``learner.optim.learner_threads``): the actors play only in
+        the self-play phase and while the replay's rate limiter does not hold them; returns the count."""
+        busy = self.phase == "selfplay" and self.flow.held() is None
+        self.threads = apply_threads(self.cfg, actors_busy=busy)
+        return self.threads
+
     def _step(self, prefetcher: Prefetcher[BatchMessage]) -> None:
         """One train step on the next prefetched batch, and the weights publish when it is due."""
         item = prefetcher.get(timeout=0.1)
         if item is None:
             return
         _, reply = item
+        self.apply_threads()
         self.trainer.train_step(reply.batch)
         self._track(reply)
         self._log_viz()

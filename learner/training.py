@@ -17,12 +17,13 @@ from common.config import Config
 from common.runtime import Periodic
 from common.transition import TransitionBatch
 from learner.agent import Agent
+from learner.optim import apply_threads
 
 
 def configure_torch(cfg: Config) -> None:
-    """Thread count (``learner.threads``) and the torch seed (``run.seed``), so initial weights repeat."""
-    if cfg.learner.threads > 0:
-        torch.set_num_threads(cfg.learner.threads)
+    """Thread count (``learner.optim.learner_threads``: every core before self-play starts) and the torch
+    seed (``run.seed``), so initial weights repeat."""
+    apply_threads(cfg, actors_busy=False)
     torch.manual_seed(cfg.run.seed)
 
 

@@ -50,7 +50,8 @@ def test_asrse3_shapes(space, size):
     c_h = 1 if space == "xyt" else 3
     q1, e = nets.q1(torch.rand(3, 90, 90), torch.rand(3, c_h, 24, 24))
     assert q1.shape == (3, 2, 8100) and q1.dtype == torch.float32
-    assert e.shape == (3, 32, 8, 8)
+    side = 8 if size == "paper" else 6  # compact: the 96 canvas pools to 6×6
+    assert e.shape == (3, 32, side, side)
     levels = (8,) if space == "xyt" else (8, 16, 7, 7)
     for level, (n, c) in enumerate(zip(levels, nets.spec.head_image_channels, strict=True), start=2):
         q = nets.head(level, torch.rand(3, c + c_h, 24, 24), e)
@@ -113,3 +114,62 @@ def test_net_spec_rejects_bad_model_config():
     cfg.model.width = -1.0
     with pytest.raises(ValueError, match="model.width"):
         net_spec(cfg)
+
+
+def test_canvas_defaults_and_refusals():
+    assert net_spec(cfg_of()).canvas == 96  # compact: the smallest multiple of 16 holding 90
+    assert net_spec(cfg_of("model.size=paper")).canvas == PAD_SIZE
+    assert net_spec(cfg_of("model.architecture=fcn")).canvas == PAD_SIZE  # it rotates the heightmap
+    assert net_spec(cfg_of("model.canvas=112")).canvas == 112
+    for bad in ("model.canvas=100", "model.canvas=80"):
+        with pytest.raises(ValueError, match="model.canvas"):
+            net_spec(cfg_of(bad))
+    for other in ("model.size=paper", "model.architecture=fcn"):
+        with pytest.raises(ValueError, match="model.canvas 96"):
+            net_spec(cfg_of(other, "model.canvas=96"))
+
+
+def test_canvas_128_keeps_the_hash_strings_and_others_change_it():
+    # the strings arch_hash gave before model.canvas existed: checkpoints and weights made then stay valid
+    assert arch_hash(cfg_of("model.canvas=128")) == "f6a1facff2ece7b5"
+    assert arch_hash(cfg_of("model.size=paper")) == "fae57d94ee39e245"
+    assert arch_hash(cfg_of("model.architecture=fcn")) == "88964cc4c94a05d9"
+    assert arch_hash(cfg_of("model.width=0.25", "model.canvas=128")) == "deba6a8cee0b2826"
+    hashes = {arch_hash(cfg_of(f"model.canvas={c}")) for c in (96, 112, 128)}
+    assert len(hashes) == 3 and arch_hash(cfg_of()) == arch_hash(cfg_of("model.canvas=96"))
+
+
+def _pixel_identity(nets: QNetworks) -> QNetworks:
+    """Zero every weight but one path, stem conv → stem block → up_last shortcut → heads, each passing
+    channel 0 through: both Q maps are then the heightmap itself, pixel for pixel."""
+    unet = nets.nets[0]
+    with torch.no_grad():
+        for p in unet.parameters():
+            p.zero_()
+        unet.stem[0].weight[0, 0, 1, 1] = 1.0
+        unet.up_last.shortcut.weight[0, 0] = 1.0  # channel 0 of the skip (the cat is [skip, up])
+        unet.heads.layer.weight[:, 0] = 1.0
+    return nets
+
+
+@pytest.mark.parametrize("canvas", [96, 112, 128])
+def test_q_map_pixels_are_the_action_grid_on_every_canvas(canvas):
+    """With q1 made the identity on pixels, Q(px, py) is the heightmap at (px, py): the canvas is cropped
+    back exactly onto the 90×90 action grid (flat index px·90 + py), and the argmax is the raised pixel."""
+    torch.manual_seed(0)
+    nets = _pixel_identity(build_networks(cfg_of("model.width=0.125", f"model.canvas={canvas}")))
+    hm = torch.rand(2, 90, 90) * 0.01
+    hm[0, 3, 87], hm[1, 88, 1] = 1.0, 1.0  # near the borders, where a shifted crop would miss
+    q, e = nets.q1(hm, torch.rand(2, 1, 24, 24))
+    assert q.shape == (2, 2, 8100) and e.shape[-1] == canvas // 16
+    torch.testing.assert_close(q, hm.flatten(1)[:, None].expand(2, 2, 8100), rtol=0, atol=1e-6)
+    assert q[:, 0].argmax(dim=1).tolist() == [3 * 90 + 87, 88 * 90 + 1]
+
+
+def test_small_canvas_shapes_and_heads():
+    torch.manual_seed(0)
+    nets = build_networks(cfg_of("env.action_space=6dof", "model.width=0.125", "model.canvas=112"))
+    q1, e = nets.q1(torch.rand(3, 90, 90), torch.rand(3, 3, 24, 24))
+    assert q1.shape == (3, 2, 8100) and e.shape == (3, 32, 7, 7)
+    for level, (n, c) in enumerate(zip((8, 16, 7, 7), nets.spec.head_image_channels, strict=True), start=2):
+        assert nets.head(level, torch.rand(3, c + 3, 24, 24), e).shape == (3, 2, n)
