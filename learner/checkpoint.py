@@ -59,9 +59,11 @@ class Checkpoint:
 
 
 def describe_net(net: dict[str, Any]) -> str:
-    """A short human description of a ``NetSpec`` dict, e.g. ``asrse3/xyt size=compact width=0.125``."""
+    """A short human description of a ``NetSpec`` dict, e.g. ``asrse3/xyt size=compact width=0.125
+    canvas=96`` (a header from before ``model.canvas`` existed was made with 128)."""
     return (
-        f"{net.get('architecture')}/{net.get('action_space')} size={net.get('size')} width={net.get('width')}"
+        f"{net.get('architecture')}/{net.get('action_space')} size={net.get('size')} width={net.get('width')} "
+        f"canvas={net.get('canvas', 128)}"
     )
 
 

@@ -173,3 +173,14 @@ def test_small_canvas_shapes_and_heads():
     assert q1.shape == (3, 2, 8100) and e.shape == (3, 32, 7, 7)
     for level, (n, c) in enumerate(zip((8, 16, 7, 7), nets.spec.head_image_channels, strict=True), start=2):
         assert nets.head(level, torch.rand(3, c + 3, 24, 24), e).shape == (3, 2, n)
+
+
+def test_a_checkpoint_of_another_canvas_is_refused_naming_both(tmp_path):
+    from learner.algorithms import make_agent
+    from learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+
+    old = cfg_of("model.width=0.0625", "model.canvas=128")
+    path = save_checkpoint(tmp_path / "old.ckpt", old, make_agent(old).state_dict(), {"step": 0})
+    assert load_checkpoint(path, old).arch == arch_hash(old)
+    with pytest.raises(CheckpointError, match=r"canvas=128\) but this config builds .*canvas=96\)"):
+        load_checkpoint(path, cfg_of("model.width=0.0625"))
