@@ -8,6 +8,7 @@ config never silently falls back to a default.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -112,7 +113,8 @@ class AgentConfig:
     huber_delta: float = 1.0  # δ of the Huber TD loss
     explore_min_height: float = 0.01  # m; ε-random pixels are drawn among pixels above it (any pixel if none)
     # "objects": greedy and ε-random actions only where the gripper is above an object (common/masks.py;
-    # the paper's Section 5.1 DQN comparison); "none": the greedy chain may choose any pixel
+    # the paper's Section 5.1 DQN comparison); "picks": the same on PICKs only (empty gripper), places unmasked;
+    # "none": the greedy chain may choose any pixel
     action_mask: str = "none"
     mask_window: int = 4  # half-width (px) of the heuristic-z window that must hold an object pixel
     ddpg_noise: float = 0.1  # σ of the Gaussian exploration noise on DDPG's tanh actions (in [-1, 1])
@@ -132,6 +134,12 @@ class LearnerConfig:
     weights_every: int = 100  # updates between weight broadcasts to the actors
     checkpoint_seconds: float = 300.0  # s between learner checkpoints (and one at the end)
     prefetch: int = 2  # batches requested ahead of the update that needs them
+    # "c4": each sampled x-y-θ PICK row turned by a random quarter turn among those exact for it; "c4_places"
+    # turns PLACE rows too, exact in their dynamics, not always in their in-hand image (learner/augment.py)
+    augment: str = "none"
+    lr_decay: str = "none"  # "cosine" or "step" (4 equal drops) from lr to lr·lr_floor over lr_decay_steps
+    lr_decay_steps: int = 0  # updates the lr decay spans; 0: learner.total_steps
+    lr_floor: float = 0.1  # lr at the end of the decay, as a fraction of learner.lr
     # torch intra-op threads; 0: auto (learner.optim.learner_threads): every core of this process in pretraining
     # and while the replay holds the actors, the cores minus host_actors + inference.servers in self-play (>= 1)
     threads: int = 0
@@ -330,7 +338,9 @@ def _validate(cfg: Config) -> None:
         "model.architecture": (cfg.model.architecture, ("asrse3", "fcn")),
         "model.size": (cfg.model.size, ("paper", "compact")),
         "agent.algorithm": (cfg.agent.algorithm, ("sdqfd", "dqfd", "adet", "dqn", "bc", "ddpg")),
-        "agent.action_mask": (cfg.agent.action_mask, ("none", "objects")),
+        "agent.action_mask": (cfg.agent.action_mask, ("none", "objects", "picks")),
+        "learner.augment": (cfg.learner.augment, ("none", "c4", "c4_places")),
+        "learner.lr_decay": (cfg.learner.lr_decay, ("none", "cosine", "step")),
         "agent.target": (cfg.agent.target, ("nstep", "1step")),
         "agent.margin_variant": (cfg.agent.margin_variant, ("paper", "reference")),
         "learner.device": (cfg.learner.device, ("auto", "cpu", "cuda")),
@@ -360,6 +370,7 @@ def _validate(cfg: Config) -> None:
             f"env.action_space=xyt and model.architecture=asrse3 (got {cfg.env.action_space}, "
             f"{cfg.model.architecture})"
         )
+    _validate_updates(cfg)
     if cfg.agent.mask_window < 0 or cfg.agent.ddpg_noise < 0:
         raise ConfigError("config keys 'agent.mask_window' and 'agent.ddpg_noise' must be >= 0")
     if not 0.0 <= cfg.replay.expert_fraction <= 1.0:
@@ -376,6 +387,39 @@ def _validate(cfg: Config) -> None:
             "config keys 'inference.max_wait_ms', 'inference.retries', 'inference.threads', 'inference.servers' "
             f"(each >= 0) and 'inference.timeout_s' (> 0) are out of range: {inf.max_wait_ms}, {inf.retries}, "
             f"{inf.threads}, {inf.servers}, {inf.timeout_s}"
+        )
+
+
+def _validate_updates(cfg: Config) -> None:
+    """The keys of learner/augment.py, learner/lr_decay.py and the picks mask: only where they are exact."""
+    env, lc = cfg.env, cfg.learner
+    if lc.augment != "none" and env.action_space != "xyt":
+        raise ConfigError(
+            "config key 'learner.augment': c4 turns are exact for env.action_space=xyt only (a 6-DOF in-hand "
+            "image is the voxel projection of an off-centre crop, which a quarter turn does not keep); set none"
+        )
+    if lc.augment != "none" and env.theta_bins % 2:
+        raise ConfigError(
+            f"config key 'learner.augment': c4 turns θ by bins/2 and needs an even env.theta_bins, got "
+            f"{env.theta_bins}"
+        )
+    if lc.augment != "none" and not math.isclose(
+        env.workspace_x[1] - env.workspace_x[0], env.workspace_y[1] - env.workspace_y[0]
+    ):
+        raise ConfigError("config key 'learner.augment': c4 needs a square workspace (env.workspace_x, _y)")
+    if lc.lr_decay != "none" and (lc.lr_decay_steps or lc.total_steps) < 1:
+        raise ConfigError(
+            f"config key 'learner.lr_decay' = {lc.lr_decay} needs learner.lr_decay_steps (or "
+            "learner.total_steps) > 0: the number of updates the decay spans"
+        )
+    if not 0.0 < lc.lr_floor <= 1.0 or lc.lr_decay_steps < 0:
+        raise ConfigError(
+            f"config keys 'learner.lr_floor' = {lc.lr_floor} (a fraction of lr, in (0, 1]) and "
+            f"'learner.lr_decay_steps' = {lc.lr_decay_steps} (>= 0) are out of range"
+        )
+    if cfg.agent.action_mask == "picks" and cfg.agent.algorithm == "ddpg":
+        raise ConfigError(
+            "config key 'agent.action_mask': picks masks the Q learners' greedy chain; ddpg takes none or objects"
         )
 
 

@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from common.config import AgentConfig
 from common.geometry import PICK_WINDOW, PLACE_WINDOWS
 
-MASKS = ("none", "objects")
+MASKS = ("none", "objects", "picks")  # picks: the objects mask on PICKs only, PLACEs unmasked
 
 Heights = np.ndarray | torch.Tensor
 PLACE_REACH = max(PICK_WINDOW, *PLACE_WINDOWS.values())  # px, the widest heuristic-z window of a held object
@@ -96,10 +96,22 @@ def reach(holding: Heights, agent: AgentConfig) -> Heights:
 
 def action_mask(heightmap: Heights, agent: AgentConfig, holding: Heights | None = None) -> Heights | None:
     """The greedy chain's pixel mask under ``agent.action_mask`` (None: no mask), (B, S, S) bool; ``holding``
-    (B,) bool, the gripper state of each row, picks each row's reach (PICK or PLACE)."""
+    (B,) bool, the gripper state of each row, is what ``objects`` (pick or place reach) and ``picks`` need."""
     if agent.action_mask == "none":
         return None
-    return object_pixels(heightmap, agent.explore_min_height, reach(_held(holding, "objects"), agent))
+    if agent.action_mask == "objects":
+        return object_pixels(heightmap, agent.explore_min_height, reach(_held(holding, "objects"), agent))
+    allowed = object_pixels(heightmap, agent.explore_min_height, agent.mask_window)
+    return picks_only(allowed, holding)
+
+
+def picks_only(allowed: Heights, holding: Heights | None) -> Heights:
+    """``picks``: the object mask on the rows whose gripper is empty (PICKs); a holding row (a PLACE) allows
+    every pixel (SDQfD's expert picks are all above an object, its places are not)."""
+    holding = _held(holding, "picks")
+    if isinstance(allowed, torch.Tensor):
+        return allowed | torch.as_tensor(holding, dtype=torch.bool, device=allowed.device)[:, None, None]
+    return allowed | np.asarray(holding, dtype=bool)[:, None, None]
 
 
 def _held(holding: Heights | None, mask: str) -> Heights:

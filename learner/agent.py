@@ -290,7 +290,7 @@ class QActing(ActingBase):
         self, hm: np.ndarray | torch.Tensor, g: np.ndarray | torch.Tensor | None = None
     ) -> torch.Tensor | None:
         """``agent.action_mask`` of a heightmap batch as a tensor on this device (None without a mask); ``g``,
-        the holding flags, is what the ``objects`` mask needs (pick or place reach)."""
+        the holding flags, is what the ``objects`` (pick or place reach) and ``picks`` masks need."""
         if self.cfg.agent.action_mask == "none":
             return None
         if not isinstance(hm, torch.Tensor):

@@ -50,7 +50,7 @@ from common.viz import Viz
 from common.wire import SELFPLAY_TABLE, BatchMessage, WireSpec, encode_weights
 from learner.algorithms import make_agent
 from learner.batches import Prefetcher, ReplayBatches
-from learner.checkpoint import load_checkpoint, restore_rng, save_checkpoint
+from learner.checkpoint import load_checkpoint, refuse_unreadable, restore_rng, save_checkpoint
 from learner.optim import apply_threads
 from learner.training import Trainer, configure_torch
 from learner.versions import VersionCounter, run_identity
@@ -142,6 +142,7 @@ class LearnerService(Service):
         self.cfg, lc = cfg, cfg.learner
         self.run_dir = (run_dir if isinstance(run_dir, RunDir) else RunDir(run_dir)).create()
         self.checkpoint_path = self.run_dir.checkpoint
+        refuse_unreadable(self.checkpoint_path, resume)  # never overwrite a checkpoint that cannot be read
         self.spec = WireSpec.from_config(cfg)
         self.agent = make_agent(cfg)
         self.version = 0

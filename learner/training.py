@@ -17,6 +17,8 @@ from common.config import Config
 from common.runtime import Periodic
 from common.transition import TransitionBatch
 from learner.agent import Agent
+from learner.augment import Augmenter
+from learner.lr_decay import set_decayed_lr
 from learner.optim import apply_threads
 
 
@@ -28,12 +30,15 @@ def configure_torch(cfg: Config) -> None:
 
 
 class Trainer:
-    """``train_step``: one ``Agent.update`` on a batch, counted, with the periodic checkpoint."""
+    """``train_step``: one ``Agent.update`` on a batch, counted, with the periodic checkpoint; the batch path of
+    every sampled row (expert and self-play, pretraining and the service), so the augmentation
+    (``learner.augment``) and the lr schedule (``learner.lr_decay``) act here."""
 
     def __init__(self, agent: Agent, checkpoint: Callable[[], Any], checkpoint_seconds: float) -> None:
         self.agent = agent
         self.checkpoint = checkpoint
         self.checkpoint_timer = Periodic(checkpoint_seconds)
+        self.augmenter = Augmenter(agent.cfg)
         self.samples = 0
         self.metrics: dict[str, float] = {}
 
@@ -42,8 +47,10 @@ class Trainer:
         return self.agent.step
 
     def train_step(self, batch: TransitionBatch) -> dict[str, float]:
-        """Update the agent on ``batch``; returns its metrics (loss terms, TD error)."""
-        self.metrics = self.agent.update(batch)
+        """Update the agent on ``batch``; returns its metrics (loss terms, TD error, the lr it used)."""
+        lr = set_decayed_lr(self.agent.optimizers, self.agent.step, self.agent.cfg.learner)
+        self.metrics = self.agent.update(self.augmenter.augment(batch, self.agent.step))
+        self.metrics["lr"] = lr
         self.samples += len(batch)
         if self.checkpoint_timer.due():
             self.checkpoint()
