@@ -233,6 +233,9 @@ class TransportConfig:
     shm_pool_mb: int = 256  # MiB of the shared-memory pool (weights need more than Zenoh's 16 MiB default)
     zstd: bool = False  # zstd-compress transitions, batches and weights on the wire
     security: SecurityConfig = field(default_factory=SecurityConfig)
+    # file of the run's Zenoh user/password that every session presents and requires (usrpwd on plain TCP);
+    # `asrse3 train` makes one per run, 0600 (<run dir>/secret/zenoh-users); "": none (docs/security.md)
+    run_secret: str = ""
 
 
 @dataclass

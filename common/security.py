@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import secrets
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -249,6 +250,44 @@ def _existing(path: Path, what: str) -> str:
     if not path.is_file():
         raise SecurityError(f"{what}: {path} does not exist (make it with `asrse3 certs`, docs/security.md)")
     return str(path)
+
+
+RUN_SECRET_USER = "run"
+
+
+def run_secret_path(run_root: Path) -> Path:
+    """Where ``asrse3 train`` keeps the run's Zenoh user/password (its folder 0700, the file 0600)."""
+    return Path(run_root) / "secret" / "zenoh-users"
+
+
+def make_run_secret(path: Path) -> Path:
+    """Write a fresh per-run usrpwd dictionary ``run:<random>`` at ``path``, readable by its owner only.
+
+    Every role of a one-host run presents that user/password and requires it of every peer (the same
+    file is both), so another local user, who cannot read it, can neither join the run's Zenoh sessions nor
+    read or command anything in them, although they listen on 127.0.0.1 (docs/security.md)."""
+    path = Path(path)
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    os.chmod(path.parent, 0o700)
+    tmp = path.with_name(path.name + ".new")
+    tmp.unlink(missing_ok=True)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(f"{RUN_SECRET_USER}:{secrets.token_hex(32)}\n")
+    os.replace(tmp, path)
+    return path
+
+
+def apply_run_secret(conf: Any, path: str) -> None:
+    """Add the run secret of ``path`` (``make_run_secret``) to ``conf``: presented and required (usrpwd)."""
+    text = _read_secret(Path(path), "the run's Zenoh secret (transport.run_secret)")
+    user, _, password = text.partition(":")
+    if user != RUN_SECRET_USER or not password:
+        raise SecurityError(
+            f"{path} is not a run secret ({RUN_SECRET_USER}:<password>); restart asrse3 train"
+        )
+    auth = {"user": user, "password": password, "dictionary_file": str(path)}
+    conf.insert_json5("transport/auth/usrpwd", json.dumps(auth))
 
 
 def apply_client_security(conf: Any, transport_cfg: Any) -> None:

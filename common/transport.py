@@ -30,7 +30,7 @@ import zenoh
 
 from common.errors import TransportError
 from common.keys import Keys
-from common.security import apply_client_security
+from common.security import apply_client_security, apply_run_secret
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +59,8 @@ def zenoh_config(transport_cfg: Any) -> zenoh.Config:
         conf.insert_json5("transport/shared_memory/transport_optimization/pool_size", str(pool))
     if transport_cfg.security.enabled:
         apply_client_security(conf, transport_cfg)  # TLS, mutual TLS, user/password (docs/security.md)
+    elif getattr(transport_cfg, "run_secret", ""):
+        apply_run_secret(conf, transport_cfg.run_secret)  # `asrse3 train`'s per-run user/password
     return conf
 
 

@@ -169,7 +169,11 @@ def status_main(argv: list[str] | None = None) -> int:
     cfg, run_dir = _config(args, p)
     t = cfg.transport
     transport = TransportConfig(
-        mode="client" if t.mode == "client" else "peer", connect=t.connect, listen=[], security=t.security
+        mode="client" if t.mode == "client" else "peer",
+        connect=t.connect,
+        listen=[],
+        security=t.security,
+        run_secret=t.run_secret,
     )  # secure profile: as the operator (for_role in collect)
     finished = run_dir is not None and run_dir.summary.is_file()
     try:

@@ -48,6 +48,7 @@ from common.ops.webviewer import VIEWER_MODES, Viewer, prepare_viz
 from common.progress import PretrainClock, Progress, format_seconds, phase_text
 from common.rundir import RunDir
 from common.runtime import TEARDOWN_SECONDS, RunOutcome, Stop, install_stop_signals
+from common.security import make_run_secret, run_secret_path
 from common.statkeys import ActorStat, LearnerStat
 from common.transport import free_port
 
@@ -193,7 +194,7 @@ def _role_argv(command: str, run_dir: RunDir) -> list[str]:
     ]
 
 
-def _open_hub(cfg: Config, port: int) -> zenoh.Session:
+def _open_hub(cfg: Config, port: int, run_secret: str) -> zenoh.Session:
     from common.config import TransportConfig
     from common.transport import open_session
 
@@ -204,17 +205,20 @@ def _open_hub(cfg: Config, port: int) -> zenoh.Session:
             listen=[f"tcp/127.0.0.1:{port}"],
             shared_memory=t.shared_memory,
             shm_pool_mb=t.shm_pool_mb,
+            run_secret=run_secret,
         )
     )
 
 
 def prepare_run(cfg: Config, run_dir: RunDir, hub_port: int) -> Path:
-    """Write the config every role reads: this run's, with transport pointed at the supervisor's hub."""
+    """Write the config every role reads: this run's, with transport pointed at the supervisor's hub and a
+    fresh run secret (``common.security.make_run_secret``: only this user can join the run's sessions)."""
     run_dir.create()
     data = cfg.to_dict()
     data["transport"]["mode"] = "peer"
     data["transport"]["connect"] = [f"tcp/127.0.0.1:{hub_port}"]
     data["transport"]["listen"] = []
+    data["transport"]["run_secret"] = str(make_run_secret(run_secret_path(run_dir.root)))
     data["replay"]["storage_dir"] = data["replay"]["storage_dir"] or str(run_dir.replay)
     run_dir.config.write_text(yaml.safe_dump(json.loads(json.dumps(data)), sort_keys=False))
     run_dir.endpoint.write_text(f"tcp/127.0.0.1:{hub_port}\n")
@@ -516,7 +520,7 @@ class Supervisor:
 
     def run(self, viewer: Viewer | None = None) -> int:
         self.recorder = open_recorder(self.cfg, self.run_dir.root)
-        hub = _open_hub(self.cfg, self.hub_port)
+        hub = _open_hub(self.cfg, self.hub_port, str(run_secret_path(self.run_dir.root)))
         sub = self._subscribe_stats(hub)
         install_stop_signals(self.stop)
         t0 = time.monotonic()
