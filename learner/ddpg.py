@@ -17,7 +17,8 @@ quantised to 22.5°. Exploration: Gaussian noise of σ = ``agent.ddpg_noise`` on
 (common/masks.py).
 
 Training (``DDPGAgent.update``, through the same learner service, replay and weights): the critic regresses
-r + γ (1 − done) Q̄(s', μ̄(s')) with the Huber loss at the stored action, the actor ascends Q(s, μ(s)) less a
+r + γ (1 − done) Q̄(s', μ̄(s')) with the Huber loss at the stored action, μ̄(s') snapped to the grid and the
+mask as an executed action is (``DDPGAgent.target_action``), the actor ascends Q(s, μ(s)) less a
 small penalty on its pre-tanh outputs (``PRE_TANH_PENALTY``, our choice: it keeps tanh out of saturation);
 target nets are hard copies every ``learner.target_update`` steps, as for the Q learners. Weights messages
 carry the actor network only (what actors run).
@@ -68,6 +69,7 @@ ACTION_FEATURES = 64
 # On that 2s place the greedy place succeeded from update 500–1500 on with it (4 draws), 1250–1750 without
 # (3 draws). At 0.01 it costs under 0.01 of Q anywhere inside ±0.76 of the range.
 PRE_TANH_PENALTY = 0.01
+SATURATED = 2.0  # |pre-tanh| above it counts as saturated (tanh'(2) = 0.07): ``saturation/actor``, a fraction
 ARCH_VERSION = 3  # 2: the scene's feature map is flattened, not pooled; 3: the action encoding is 64 wide
 
 
@@ -300,15 +302,27 @@ class DDPGAgent(Checkpointed, DDPGActing):
     def sync_target(self) -> None:
         self.target.load_state_dict(self.nets.state_dict())
 
+    def target_action(self, hm: torch.Tensor, in_hand: torch.Tensor, holding: torch.Tensor) -> torch.Tensor:
+        """μ̄(s') as an actor would execute it: scaled to the grid, snapped to the mask (``agent.action_mask``),
+        back in [−1, 1]³. The critic only ever learns values at grid-valid, allowed actions, so its target
+        is read at one of those too, not at a continuous action off the grid or outside the mask."""
+        unit = self.target.actor(hm, in_hand, holding).float().cpu().numpy()
+        actions = to_grid(unit, self.grid)
+        allowed = action_mask(hm.float().cpu().numpy(), self.cfg.agent, holding.cpu().numpy())
+        if allowed is not None:
+            actions = snap_to_mask(actions, allowed)
+        return to_unit(torch.from_numpy(actions), self.grid).to(hm.device)
+
     def update(self, batch: TransitionBatch) -> dict[str, float]:
-        """One critic and one actor step on a batch; returns the losses, TD error and Q statistics."""
+        """One critic and one actor step on a batch; returns the losses, TD error, Q statistics and the
+        fraction of the actor's pre-tanh outputs beyond ±``SATURATED``."""
         t = {k: self._tensor(v) for k, v in batch_arrays(batch, self.schema).items()}
         hm, ih, g = t["heightmap"], t["in_hand"], t["holding"]
         critic_opt, actor_opt = self.optimizers
         with autocast(self.device, self.amp):
             with torch.no_grad():
                 nxt = (t["next_heightmap"], t["next_in_hand"], t["next_holding"])
-                q_next = self.target.critic(*nxt, self.target.actor(*nxt)).float()
+                q_next = self.target.critic(*nxt, self.target_action(*nxt)).float()
                 target = bootstrap(t["reward"], t["done"], q_next, self.cfg.agent.gamma)
             q = self.nets.critic(hm, ih, g, to_unit(t["action"], self.grid)).float()
         critic_loss = huber_td(q, target, self.cfg.agent.huber_delta)
@@ -337,6 +351,7 @@ class DDPGAgent(Checkpointed, DDPGActing):
                     q.mean(),
                     target.mean(),
                     (target - q).abs().mean(),
+                    (pre.detach().abs() > SATURATED).float().mean(),
                 ]
             )
             .detach()
@@ -344,5 +359,6 @@ class DDPGAgent(Checkpointed, DDPGActing):
             .tolist()
         )
         names = ["loss", "loss_td/critic", "loss_actor", "q_pred/critic", "target/critic", "td_error"]
+        names.append("saturation/actor")
         out = dict(zip(names, values, strict=True))
         return out | {"step": float(self.step), "expert_fraction": float(batch.expert.mean())}

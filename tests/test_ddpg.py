@@ -16,7 +16,7 @@ from actor.policy import LearnedPolicy
 from common.actions import grid_from_config
 from common.config import ConfigError, load_config
 from common.episodes import read_episodes
-from common.masks import object_pixels
+from common.masks import action_mask, object_pixels
 from common.transition import Transition, TransitionBatch
 from learner.agent import random_actions
 from learner.algorithms import arch_hash, make_agent
@@ -110,6 +110,48 @@ def test_dispatch_weights_and_actor_policy():
     assert noisy.actions.shape == (1, 3) and not noisy.explored.any()
     with pytest.raises(ValueError, match="do not fit"):
         actor.chain.load_weights({"actor.nope": np.zeros(1)})
+
+
+def _real_2s_batch(cfg, episodes: int = 3) -> TransitionBatch:
+    """Transitions of a few real 2s episodes, masked random picks and places executed in pybullet."""
+    env, rng, rows = make("2s", "xyt", seed=7), np.random.default_rng(7), []
+    try:
+        for _ in range(episodes):
+            obs, done, steps = env.reset(), False, 0
+            while not done and steps < 4:
+                holding = np.array([obs.holding])
+                action = random_actions(obs.heightmap[None], env.grid, rng, cfg.agent, holding)[0]
+                nxt, reward, done, _ = env.step(action)
+                rows.append(Transition(obs, action, reward, done, nxt, 0, False))
+                obs, steps = nxt, steps + 1
+    finally:
+        env.close()
+    return TransitionBatch.stack(rows)
+
+
+def test_the_target_critic_is_read_at_grid_valid_mask_allowed_actions():
+    """μ̄(s') is snapped as an executed action is: every action the target critic sees in an update is a pixel
+    centre and a θ bin (to_unit of to_grid gives it back) inside the s' row's mask. The target actor is pushed
+    into the (0, 0) corner, off every 2s mask, so an unsnapped target action fails both checks."""
+    cfg = _ddpg("agent.action_mask=objects", "learner.precision=fp32")
+    torch.manual_seed(0)
+    agent, batch = DDPGAgent(cfg), _real_2s_batch(cfg)
+    assert batch.holding.any() and not batch.holding.all()  # picks and places, both mask reaches
+    with torch.no_grad():
+        agent.target.actor.fc[-1].bias.fill_(-3.0)
+    seen = []
+    hook = agent.target.critic.register_forward_hook(lambda _m, args, _out: seen.append(args[3].clone()))
+    try:
+        agent.update(batch)
+    finally:
+        hook.remove()
+    (action,) = seen
+    grid = agent.grid
+    indices = to_grid(action.numpy(), grid)
+    torch.testing.assert_close(to_unit(torch.from_numpy(indices), grid), action)
+    allowed = action_mask(batch.next_heightmap, cfg.agent, batch.next_holding)
+    assert allowed[np.arange(len(indices)), indices[:, 0], indices[:, 1]].all()
+    assert not allowed[:, 0, 0].any()  # the corner the unsnapped action would have been read at
 
 
 def _greedy_place_succeeds(agent: DDPGAgent, env, snap: tuple, obs) -> bool:
