@@ -28,6 +28,7 @@ CREDENTIALS = "/etc/asrse3/credentials"
 # What each overlay runs: inference servers (and remote actors), the secure profile.
 INFERENCE = {"cpu": False, "gpu": True, "secure": True}
 SECURE = {"cpu": False, "gpu": False, "secure": True}
+SECURE_ACTORS = [("StatefulSet", "asrse3-actor-0"), ("StatefulSet", "asrse3-actor-1")]  # one per actor id
 # Keys a launcher sets in the run config; every other key is the run's own (deploy/configs/default.yaml).
 DEPLOY_KEYS = {
     "transport.mode",
@@ -71,6 +72,10 @@ def _pods(docs: list[dict]) -> dict[str, dict]:
         for d in docs
         if d["kind"] in ("Deployment", "StatefulSet")
     }
+
+
+def _actor_pods(docs: list[dict]) -> dict[str, dict]:
+    return {name: spec for name, spec in _pods(docs).items() if name.startswith("asrse3-actor")}
 
 
 def _argv(container: dict) -> list[str]:
@@ -137,7 +142,9 @@ def test_overlays_validate_against_the_kubernetes_schemas(rendered):
         ("StatefulSet", "asrse3-replay"),
         ("Deployment", "asrse3-learner"),
     }
-    want.add(("StatefulSet" if SECURE[overlay] else "Deployment", "asrse3-actor"))  # fixed ids when secure
+    want |= (
+        set(SECURE_ACTORS) if SECURE[overlay] else {("Deployment", "asrse3-actor")}
+    )  # one per id when secure
     if INFERENCE[overlay]:
         want.add(("StatefulSet", "asrse3-inference"))
     assert workloads == want
@@ -169,9 +176,8 @@ def test_gpu_only_in_the_gpu_overlay_and_volumes_where_state_lives(rendered):
     assert gpus == {
         "asrse3-router": None,
         "asrse3-replay": None,
-        "asrse3-actor": None,
         "asrse3-learner": gpu,
-    } | ({"asrse3-inference": gpu} if INFERENCE[overlay] else {})
+    } | ({"asrse3-inference": gpu} if INFERENCE[overlay] else {}) | {name: None for name in _actor_pods(docs)}
     cfg = _config(docs)
     replay = _by_kind(docs, "StatefulSet")["asrse3-replay"]
     (claim,) = replay["spec"]["volumeClaimTemplates"]
@@ -255,8 +261,8 @@ def test_same_role_commands_flags_and_config_keys_as_the_slurm_script(rendered, 
     assert k8s["actor"][k8s["actor"].index("--incarnation") + 1] == "auto"
     assert slurm["actor"][slurm["actor"].index("--incarnation") + 1] == "auto"
     assert slurm["actor"][slurm["actor"].index("--id") + 1] == "1", "the Slurm task rank"
-    ordinal = "${HOSTNAME##*-}"  # a StatefulSet pod's ordinal: fixed ids for per-actor users
-    assert k8s["actor"][k8s["actor"].index("--id") + 1] == (ordinal if SECURE[overlay] else "auto")
+    ordinal = "${HOSTNAME##*-}"  # a StatefulSet pod's ordinal
+    assert k8s["actor"][k8s["actor"].index("--id") + 1] == ("1" if SECURE[overlay] else "auto")  # its own id
     if INFERENCE[overlay]:
         assert k8s["inference"][k8s["inference"].index("--id") + 1] == ordinal
         assert slurm["inference"][slurm["inference"].index("--id") + 1] == "1", "the Slurm task rank"
@@ -309,3 +315,18 @@ def test_the_slurm_secure_path_refuses_incomplete_credentials(tmp_path):
     assert prepare("--router", "tls/n:7447", "--secure", str(secrets), "--actors", "1").returncode == 0
     made = prepare("--router", "tcp/n:7447")  # resubmitted without --secure: the run is a secure one
     assert made.returncode == 2 and f"--secure {secrets}" in made.stderr
+
+
+def test_each_secure_actor_pod_mounts_only_its_own_credential():
+    """One actor credential is worth one actor (issue 23): no pod of the secure overlay holds another id's."""
+    docs = _render("secure")
+    pods = _actor_pods(docs)
+    assert set(pods) == {name for _, name in SECURE_ACTORS}
+    for name, spec in pods.items():
+        ident = name.removeprefix("asrse3-actor-")
+        (container,) = spec["containers"]
+        argv = _argv(container)
+        assert argv[argv.index("--id") + 1] == ident, argv
+        secrets = [v["secret"]["secretName"] for v in spec["volumes"] if "secret" in v]
+        assert secrets == [f"asrse3-credentials-actor-{ident}"], secrets
+        assert _by_kind(docs, "StatefulSet")[name]["spec"]["replicas"] == 1, "one process per id"
