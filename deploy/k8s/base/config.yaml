@@ -19,7 +19,6 @@ learner:
   weights_every: 25
   target_update: 100
   checkpoint_seconds: 60
-  threads: 1
 replay:
   min_size: 32
   storage_dir: /var/lib/asrse3/replay/log
