@@ -14,7 +14,9 @@ Entities: ``actor/<id>/heightmap``, ``actor/<id>/in_hand``, ``actor/<id>/q1`` (t
 viridis, with a colour bar whose ends are labelled with the map's min and max, and the chosen pixel as a
 labelled point), ``actor/<id>/levels`` (the q2..q5 bar charts over each level's values in degrees or cm,
 the chosen bin in red, one label per chart), ``actor/<id>/episode/{success,length}``, ``learner/loss/*``,
-``learner/td_error``, ``actors/success_rate``, ``actors/episode_length`` (from ``common.ops.metrics``), ``run/status``
+``learner/td_error``, ``learner/probe/{heightmap,q1,levels,summary}`` (``learner.probe``: a fixed expert state
+every ``viz.probe_every`` learner steps, its current q1 map and q2.. charts with the greedy choice in red and
+the expert's in white), ``actors/success_rate``, ``actors/episode_length`` (from ``common.ops.metrics``), ``run/status``
 (the supervisor's text: phase with its ETA, step, episodes, success, greedy evaluations, time left; it says
 that the actors wait while the learner pretrains, when their panels are still empty).
 """
@@ -35,6 +37,7 @@ log = logging.getLogger(__name__)
 CLOSE_SECONDS = 2.0
 BAR_WIDTH, BAR_GAP = 6, 3  # pixels of the q1 colour bar and the gap before it
 CHOSEN_RGB = (230, 40, 40)
+EXPERT_RGB = (255, 255, 255)  # the probe's expert action (learner/probe/*)
 BAR_RGB = (90, 140, 200)
 CHART_H, CHART_BAR, CHART_LABEL = 32, 6, 14  # pixels: bar height range, bar width, label strip per level
 # The physical values and units of the levels after q1, in the order of ActionGrid.fields[2:].
@@ -89,10 +92,14 @@ def level_axes(grid: ActionGrid) -> dict[str, tuple[str, np.ndarray]]:
 
 
 def level_charts(
-    q_values: list[np.ndarray], chosen: np.ndarray, axes: dict[str, tuple[str, np.ndarray]]
+    q_values: list[np.ndarray],
+    chosen: np.ndarray,
+    axes: dict[str, tuple[str, np.ndarray]],
+    expert: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """The q2.. bar charts of one step as one RGB image (a row of bars per level, each scaled to the level's
-    min..max, the chosen bin in red) and one label per row: level, axis and its range, chosen value, Q range.
+    min..max, the chosen bin in red, ``expert``'s bins, where given and different, in white) and one label per
+    row: level, axis and its range, chosen value (and the expert's), Q range.
 
     Drawn with numpy rather than as Rerun bar charts, which cost ~1 ms each to log."""
     names = list(axes)[: len(q_values)]
@@ -109,24 +116,37 @@ def level_charts(
         h = 1 + np.round((v - lo) / (hi - lo) * (CHART_H - 1)) if hi > lo else np.full(len(v), CHART_H // 2)
         mask = np.repeat(rows >= CHART_H - h[None, :], pitch, axis=1)
         mask[:, (np.arange(mask.shape[1]) % pitch) >= CHART_BAR] = False
-        colour = np.where((np.arange(mask.shape[1]) // pitch == k)[:, None], CHOSEN_RGB, BAR_RGB)
+        bins = np.arange(mask.shape[1]) // pitch
+        e = k if expert is None else int(expert[i])
+        colour = np.where((bins == e)[:, None], EXPERT_RGB, BAR_RGB)
+        colour = np.where((bins == k)[:, None], CHOSEN_RGB, colour)
         top = i * (CHART_H + CHART_LABEL) + CHART_LABEL
         block = img[top : top + CHART_H, : mask.shape[1]]
         block[mask] = np.broadcast_to(colour, block.shape)[mask]
         where.append([img.shape[1] / 2, top - CHART_LABEL / 2])
+        theirs = "" if expert is None else f"; expert {xs[e]:.4g} (Q {v[e]:.3g})"
         labels.append(
-            f"{q}: Q over {title} {xs[0]:.4g}..{xs[-1]:.4g}; chosen {xs[k]:.4g} (Q {v[k]:.3g}); "
+            f"{q}: Q over {title} {xs[0]:.4g}..{xs[-1]:.4g}; chosen {xs[k]:.4g} (Q {v[k]:.3g}){theirs}; "
             f"Q {lo:.3g}..{hi:.3g}"
         )
     return img, np.asarray(where, np.float32), labels
 
 
 def blueprint(actor_ids: list[int], grid: ActionGrid):  # noqa: ANN201 - rerun.blueprint.Blueprint
-    """Heightmap, Q-map, in-hand image and q2.. bar charts of the sampled actors, above the run's curves."""
+    """The learner's probe, then heightmap, Q-map, in-hand image and q2.. bar charts of the sampled actors,
+    above the run's status and curves."""
     import rerun.blueprint as rrb
 
     levels = "q2" if len(grid.fields) == 3 else "q2..q5"
-    actor_rows = []
+    probe = "learner/probe"
+    actor_rows = [
+        rrb.Horizontal(
+            rrb.Spatial2DView(origin=f"{probe}/heightmap", name="probe: a fixed expert state (m)"),
+            rrb.Spatial2DView(origin=f"{probe}/q1", name="probe q1 now (greedy red, expert white)"),
+            rrb.Spatial2DView(origin=f"{probe}/levels", name=f"probe {levels} (greedy red, expert white)"),
+            rrb.TextDocumentView(origin=f"{probe}/summary", name="probe: learner vs expert"),
+        )
+    ]
     for a in actor_ids:
         actor_rows.append(
             rrb.Horizontal(
@@ -216,32 +236,71 @@ class Viz:
         shown), ``action`` its grid indices (px, py, θ[, z, φ, ψ])."""
         if not self.enabled:
             return
-        rr, rec, base = self.rr, self.rec, f"actor/{self.ident}"
+        base = f"actor/{self.ident}"
         self._now()
+        self.rec.log(f"{base}/heightmap", self.rr.DepthImage(heightmap, meter=1.0, colormap="viridis"))
+        self.rec.log(f"{base}/in_hand", self.rr.Image(colormap(np.concatenate(list(in_hand), axis=1))))
+        self._maps(base, q_values, action)
+
+    def log_probe(
+        self,
+        heightmap: np.ndarray,
+        q_values: list[np.ndarray],
+        action: np.ndarray,
+        expert: np.ndarray,
+        learner_step: int,
+    ) -> None:
+        """The learner's probe (``learner.probe``): a fixed expert state, the current greedy chain's q1 (its
+        pixel in red, the expert's in white) and q2.. charts (the expert's bins in white), and a summary line
+        of where greedy and expert agree, under ``learner/probe/``, at ``learner_step``."""
+        if not self.enabled:
+            return
+        base = "learner/probe"
+        self._now(learner_step)
+        self.rec.log(f"{base}/heightmap", self.rr.DepthImage(heightmap, meter=1.0, colormap="viridis"))
+        self._maps(base, q_values, action, expert)
+        names = ["pixel"] + list(self.grid.fields[2:])
+        same = [bool(np.array_equal(action[:2], expert[:2]))]
+        same += [int(a) == int(e) for a, e in zip(action[2:], expert[2:], strict=True)]
+        dist = float(np.hypot(*(np.asarray(action[:2], float) - np.asarray(expert[:2], float))))
+        text = (
+            f"**learner step {learner_step}**: greedy "
+            + ", ".join(f"{n} {'=' if ok else '≠'} expert" for n, ok in zip(names, same, strict=True))
+            + f"; greedy pixel {dist:.1f} px from the expert's"
+        )
+        self.rec.log(f"{base}/summary", self.rr.TextDocument(text, media_type=self.rr.MediaType.MARKDOWN))
+
+    def _maps(
+        self, base: str, q_values: list[np.ndarray], action: np.ndarray, expert: np.ndarray | None = None
+    ) -> None:
+        """q1 with its colour bar and labelled pixels (the chosen one; ``expert``'s) and the q2.. charts."""
+        rr, rec = self.rr, self.rec
         px, py = int(action[0]), int(action[1])
         q1 = np.asarray(q_values[0], np.float32)
         if q1.ndim == 3:
             q1 = q1[int(action[2])]
-        rec.log(f"{base}/heightmap", rr.DepthImage(heightmap, meter=1.0, colormap="viridis"))
-        rec.log(f"{base}/in_hand", rr.Image(colormap(np.concatenate(list(in_hand), axis=1))))
         rec.log(f"{base}/q1", rr.Image(with_colour_bar(colormap(q1))))
         lo, hi = float(q1.min()), float(q1.max())
         bar_x = q1.shape[1] + BAR_GAP + BAR_WIDTH / 2
         # Points2D take (x, y) = (column, row): rows of the heightmap are world x.
+        points = [[py, px], [bar_x, 0.0], [bar_x, q1.shape[0] - 1.0]]
+        radii, colours = [1.5, 0.1, 0.1], [CHOSEN_RGB, [255, 255, 255], [255, 255, 255]]
+        labels = [f"chosen {q1[px, py]:.3g}", f"max {hi:.3g}", f"min {lo:.3g}"]
+        if expert is not None:
+            ex, ey = int(expert[0]), int(expert[1])
+            points.append([ey, ex])
+            radii.append(1.5)
+            colours.append(EXPERT_RGB)
+            labels.append(f"expert {q1[ex, ey]:.3g}")
         rec.log(
             f"{base}/q1/labels",
-            rr.Points2D(
-                [[py, px], [bar_x, 0.0], [bar_x, q1.shape[0] - 1.0]],
-                radii=[1.5, 0.1, 0.1],
-                colors=[CHOSEN_RGB, [255, 255, 255], [255, 255, 255]],
-                labels=[f"chosen {q1[px, py]:.3g}", f"max {hi:.3g}", f"min {lo:.3g}"],
-                show_labels=True,
-            ),
+            rr.Points2D(points, radii=radii, colors=colours, labels=labels, show_labels=True),
         )
         if len(q_values) > 1:
-            rgb, where, labels = level_charts(q_values[1:], action[2:], self.axes)
+            marked = None if expert is None else expert[2:]
+            rgb, where, texts = level_charts(q_values[1:], action[2:], self.axes, marked)
             rec.log(f"{base}/levels", rr.Image(rgb))
-            rec.log(f"{base}/levels/labels", rr.Points2D(where, radii=0.1, labels=labels, show_labels=True))
+            rec.log(f"{base}/levels/labels", rr.Points2D(where, radii=0.1, labels=texts, show_labels=True))
 
     def log_episode(self, success: bool, length: int) -> None:
         """The outcome of one of this actor's episodes (every episode, not only the sampled ones)."""

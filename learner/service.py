@@ -52,6 +52,7 @@ from learner.algorithms import make_agent
 from learner.batches import Prefetcher, ReplayBatches
 from learner.checkpoint import load_checkpoint, refuse_unreadable, restore_rng, save_checkpoint
 from learner.optim import apply_threads
+from learner.probe import Probe
 from learner.training import Trainer, configure_torch
 from learner.versions import VersionCounter, run_identity
 
@@ -158,6 +159,7 @@ class LearnerService(Service):
         rt = self.runtime
         with rt.guard():
             self.viz = rt.enter(Viz(cfg.viz, cfg.run.name, "learner", grid=grid_from_config(cfg.env)))
+            self.probe = Probe(cfg, self.agent, self.viz)  # a fixed expert state's Q-maps in Rerun
             self.source = ReplayBatches(
                 rt.session, rt.keys, self.spec, lc.batch_size, lc.pretrain_steps, timeout=5.0
             )
@@ -268,6 +270,7 @@ class LearnerService(Service):
         self.trainer.train_step(reply.batch)
         self._track(reply)
         self._log_viz()
+        self.probe(self.agent.step, reply)
         due = self.weights_timer.due()
         if self.agent.step == self.cfg.learner.pretrain_steps:
             self.checkpoint()  # the pretrained nets, for the supervisor's greedy evaluation after pretraining

@@ -20,6 +20,7 @@ from common.viz import (
     CHART_H,
     CHART_LABEL,
     CHOSEN_RGB,
+    EXPERT_RGB,
     Viz,
     colormap,
     level_axes,
@@ -101,6 +102,23 @@ def test_actor_and_learner_entities_on_the_shared_timeline(tmp_path):
     assert learner_chunks["/learner/loss/td"][1] == {"wall_time", "learner_step"}
     assert "/actors/success_rate" in learner_chunks
     assert any(k.startswith("/viewport") for k in learner_chunks)  # the blueprint
+
+
+def test_probe_marks_the_expert_action_beside_the_greedy_one(tmp_path):
+    axes = level_axes(ActionGrid("6dof"))
+    values = [np.arange(8.0), np.arange(16.0), np.arange(7.0), np.arange(7.0)]
+    img, _, labels = level_charts(values, np.array([7, 15, 6, 6]), axes, expert=np.array([2, 15, 6, 6]))
+    white = np.all(img == EXPERT_RGB, axis=-1)
+    assert white[CHART_LABEL : CHART_LABEL + CHART_H].any() and not white[CHART_LABEL + CHART_H :].any()
+    assert "; expert 45 (Q 2);" in labels[0] and "chosen 12 (Q 15); expert 12 (Q 15)" in labels[1]
+    cfg = VizConfig(enabled=True, save=str(tmp_path / "run.rrd"))
+    viz = Viz(cfg, "r", "learner", grid=ActionGrid("6dof"))
+    hm = np.zeros((90, 90), np.float32)
+    viz.log_probe(hm, [hm, *values], np.array([1, 2, 7, 15, 6, 6]), np.array([1, 3, 2, 15, 6, 6]), 40)
+    viz.close()
+    chunks = recording_chunks(tmp_path / "run.learner-0.rrd")
+    for entity in ("heightmap", "q1", "q1/labels", "levels", "levels/labels", "summary"):
+        assert chunks[f"/learner/probe/{entity}"] == (1, {"wall_time", "learner_step"}), entity
 
 
 def test_fcn_q1_shows_the_chosen_rotation_and_xyt_has_one_level(tmp_path):
