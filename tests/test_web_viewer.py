@@ -28,6 +28,13 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader
 YELLOW = np.array([253, 231, 37])  # the top of viridis: the Q-map's maximum and the colour bar's top
 RED = np.array([230, 40, 40])  # common.viz.CHOSEN_RGB
 LOCAL = {"localhost", "127.0.0.1"}
+# Shares of the page in viridis yellow: the old minutes' frame (flat Q-map: the heightmap's edge and the colour
+# bar's top) 0.13 %, the live minute's (half the Q-map at its max) 0.35-0.5 %, measured at 1600x900.
+DATA_YELLOW, LIVE_YELLOW = 5e-4, 2.5e-3
+# Headless Chromium draws with SwiftShader (software GL) here: on the shared 2-core machine (load average 6) the
+# first frame with the run's data came 22 s after the page opened; the bound leaves room for a busier machine,
+# and the test checks what that frame shows (the live edge, in the run's layout).
+FIRST_FRAME_SECONDS = 45.0
 
 SERVER = """
 import sys, time
@@ -111,6 +118,151 @@ def test_browser_renders_streamed_recording(tmp_path):
     finally:
         server.kill()
         server.wait()
+
+
+STREAM = """
+import sys, time
+import numpy as np
+from common.config import VizConfig
+from common.viz import Viz
+viz = Viz(VizConfig(enabled=True, connect=sys.argv[1], actors=1), "webtest", "actor", 0)
+clock = [time.time() - 120.0]  # two minutes of run before now, logged at once (the CI budget)
+viz._now = lambda learner_step=None: viz.rec.set_time("wall_time", timestamp=clock[0])
+hm = np.tile(np.linspace(0.0, 0.1, 90, dtype=np.float32), (90, 1))  # yellow only at its right edge
+flat = np.zeros((90, 90), np.float32)  # the old minutes' Q-map: one colour, no yellow outside the colour bar
+step = np.zeros((90, 90), np.float32)
+step[:45] = 1.0  # the live minute's: its top half at the maximum, yellow
+ih = np.zeros((1, 24, 24), np.float32)
+for i in range(300):  # ~20 MB the server keeps: a replay from the start would show these first
+    clock[0] += 0.4
+    viz.log_step(hm, ih, [flat, np.arange(8.0)], np.array([80, 80, 3]))
+    viz.log_curves({"actors/success_rate": 0.0})
+print("live", flush=True)
+while True:
+    clock[0] = time.time()
+    viz.log_step(hm, ih, [step, np.arange(8.0)], np.array([10, 10, 3]))
+    viz.log_curves({"actors/success_rate": 1.0})
+    viz.rec.flush()
+    time.sleep(0.5)
+"""
+
+
+def _watch(page: str, profile: Path, shot: Path, seconds: float) -> tuple[float, str, set[str], float]:
+    """Open ``page`` in headless Chromium and screenshot it every 2 s until a Q-map is drawn (the page's
+    viridis yellow > ``DATA_YELLOW``) or ``seconds`` pass. Returns that screenshot's yellow share, the page's
+    loading text, every host the page asked for (outside ones refused) and the seconds from opening to it."""
+    from playwright.sync_api import sync_playwright
+
+    hosts: set[str] = set()
+
+    def log_host(route):  # noqa: ANN001 - playwright Route
+        host = urlparse(route.request.url).hostname or ""
+        hosts.add(host)
+        (route.continue_ if host in LOCAL or not host else route.abort)()
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch_persistent_context(
+            str(profile), executable_path=CHROMIUM, args=FLAGS, headless=True, viewport={"width": 1600, "height": 900}
+        )  # fmt: skip
+        browser.route("**/*", log_host)
+        try:
+            tab = browser.pages[0] if browser.pages else browser.new_page()
+            t0 = time.monotonic()
+            tab.goto(page, wait_until="load", timeout=20_000)
+            loading = tab.text_content("#center_text") or ""
+            cdp = browser.new_cdp_session(tab)
+            yellow = 0.0
+            while time.monotonic() - t0 < seconds and yellow <= DATA_YELLOW:
+                time.sleep(2.0)
+                shot.write_bytes(base64.b64decode(cdp.send("Page.captureScreenshot")["data"]))
+                yellow = _fraction(shot, YELLOW)
+            return yellow, loading, hosts, time.monotonic() - t0
+        finally:
+            browser.close()
+
+
+@pytest.mark.slow
+def test_browser_opened_late_starts_at_the_live_edge(tmp_path):
+    pytest.importorskip("playwright.sync_api")
+    if not Path(CHROMIUM).exists():
+        pytest.skip("needs Debian's chromium (apt-get install -y chromium)")
+    grpc_port, web_port = free_port(), free_port()
+    server = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(SERVER), str(grpc_port), str(web_port), "120"],
+        cwd=ROOT, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    stream = None
+    try:
+        grpc_url = server.stdout.readline().strip()
+        stream = subprocess.Popen(
+            [sys.executable, "-c", textwrap.dedent(STREAM), grpc_url], cwd=ROOT, stdout=subprocess.PIPE, text=True
+        )  # fmt: skip
+        assert stream.stdout.readline().strip() == "live", "the streaming process died"
+        time.sleep(3.0)  # the live minute goes on; the old minutes are in the server's buffer
+        shot = Path("/tmp") / f"asrse3-live-viewer-{web_port}.png"
+        # the bare address: the page server redirects it to the live page
+        page = f"http://localhost:{web_port}/"
+        yellow, loading, hosts, took = _watch(page, tmp_path / "profile", shot, FIRST_FRAME_SECONDS)
+    finally:
+        for proc in (stream, server):
+            if proc is not None:
+                proc.kill()
+                proc.wait()
+    print(f"first frame with data {took:.1f} s after opening the page (yellow {yellow:.4f}; {shot})")
+    assert hosts - LOCAL - {""} == set(), f"the page asked outside hosts: {sorted(hosts - LOCAL)}"
+    assert "Loading the asrse3 live viewer" in loading, loading
+    assert yellow > DATA_YELLOW, f"no Q-map on the page {took:.0f} s after opening it (screenshot {shot})"
+    assert yellow > LIVE_YELLOW, (
+        f"the page's first Q-map is an old one, not the live edge (screenshot {shot})"
+    )
+
+
+def test_page_server_redirects_to_the_live_page_and_blocks_outside_hosts():
+    import urllib.request
+
+    grpc_port, web_port = free_port(), free_port()
+    server = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(SERVER), str(grpc_port), str(web_port), "30"],
+        cwd=ROOT, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        server.stdout.readline()
+        page = server.stdout.readline().strip()
+        assert page.endswith("&hide_welcome_screen&persist=0"), page
+        root = urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=10)
+        assert root.url == f"http://127.0.0.1:{web_port}" + page.split(f":{web_port}", 1)[1].replace(
+            "localhost", "127.0.0.1"
+        )
+        html = root.read().decode()
+        policy = root.headers["Content-Security-Policy"]
+        assert f"connect-src 'self' http://*:{grpc_port}" in policy and "default-src 'self'" in policy
+        assert "fonts.googleapis" not in html and "Loading the asrse3 live viewer" in html
+        assert "on_viewer_event: asrse3_viewer_event" in html and "Connecting to the live run" in html
+        wasm = urllib.request.urlopen(f"http://127.0.0.1:{web_port}/re_viewer_bg.wasm", timeout=30)
+        assert wasm.headers["Content-Security-Policy"] == policy and wasm.read(4) == b"\0asm"
+    finally:
+        server.kill()
+        server.wait()
+
+
+def test_rerun_processes_run_with_analytics_off_and_leave_user_settings_alone(tmp_path):
+    import json
+    import os
+
+    from common.ops.webviewer import rerun_env
+
+    env = rerun_env()
+    try:
+        rerun = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+        out = subprocess.run(
+            [rerun, "analytics", "config"], env=env, capture_output=True, text=True, timeout=30
+        )
+        config = json.loads(out.stdout)
+        assert config["analytics_enabled"] is False, out.stdout
+        assert config["config_file_path"].startswith(env["XDG_CONFIG_HOME"])
+        assert env["XDG_CONFIG_HOME"] != os.environ.get("XDG_CONFIG_HOME")
+    finally:
+        shutil.rmtree(env["XDG_CONFIG_HOME"])
 
 
 def _listening(port: int) -> list[str]:

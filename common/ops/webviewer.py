@@ -6,11 +6,16 @@ process that lives as long as the run (``asrse3 train``'s supervisor, or ``asrse
 - a gRPC server (``viz.grpc_port``, default 9876) that the roles' ``connect_grpc`` streams into; it buffers up
   to ``viz.server_memory`` of data (the oldest is dropped first) and sends a browser that connects the newest
   data first, so a page opened late starts at the live edge instead of replaying the run from its start;
-- the web viewer (``viz.web_port``, default 9090), a static page that connects to that server.
+- the web viewer (``viz.web_port``, default 9090), a static page that connects to that server; the run's
+  layout (blueprint) is sent again every ``BLUEPRINT_SECONDS`` so that a late browser gets it among the newest.
 
 Both are the ``rerun`` CLI's (``rerun --serve-web``) in a child process, because only the CLI takes a bind
 address: they listen on ``viz.bind`` (127.0.0.1; the SSH tunnel needs nothing else), where the SDK's in-process
-servers listen on every interface. The CLI runs with ``TELEMETRY_ENABLED=false``.
+servers listen on every interface. The CLI's page server listens on a loopback port of its own behind
+``common.ops.webpage.PageServer`` (``viz.web_port``), which keeps the browser from reaching outside hosts
+(fonts, the viewer's analytics and update check). The CLI, and a desktop viewer, run with Rerun's analytics
+off without touching the user's settings: ``XDG_CONFIG_HOME`` points at a folder of this process whose
+``rerun/analytics.json`` says ``analytics_enabled: false`` (removed when the server stops).
 
 ``serve`` returns the urls and prints where to point a browser, with the SSH tunnel for a remote host. Nothing
 waits on a browser: the servers stop with the process.
@@ -20,12 +25,15 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import json
 import os
 import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,8 +41,12 @@ from typing import Any
 from urllib.parse import quote
 
 from common.errors import UsageError
+from common.ops.webpage import PageServer
 
 START_SECONDS = 20.0  # how long the rerun server may take to listen
+# The server sends a late browser the newest data first, so a blueprint sent once at the start would reach it
+# last: the layout is sent again this often (as the default, never over a layout the user changed).
+BLUEPRINT_SECONDS = 10.0
 
 
 @dataclass
@@ -47,10 +59,15 @@ class WebViewer:
     web_port: int
     rec: Any  # a rerun.RecordingStream connected to the server: it sends the default blueprint
     proc: subprocess.Popen  # the rerun CLI serving both
+    page: PageServer  # the page on web_port, in front of the CLI's
+    env: dict[str, str]  # the environment of Rerun processes: analytics off (``rerun_env``)
+    stop: threading.Event  # ends the blueprint's resending
 
     def close(self) -> None:
-        """Flush the blueprint stream and stop the server (the roles have stopped streaming by now)."""
+        """Flush the blueprint stream and stop the servers (the roles have stopped streaming by now)."""
+        self.stop.set()
         self.rec.disconnect()
+        self.page.close()
         if self.proc.poll() is None:
             self.proc.terminate()
             try:
@@ -58,6 +75,7 @@ class WebViewer:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
+        shutil.rmtree(self.env["XDG_CONFIG_HOME"], ignore_errors=True)
 
     def hint(self) -> str:
         """Where to point a browser, here and through an SSH tunnel from another machine."""
@@ -70,8 +88,34 @@ class WebViewer:
 
 
 def page_url(web_port: int, grpc_url: str) -> str:
-    """The web viewer's url with the gRPC server to connect to (``?url=``)."""
-    return f"http://localhost:{web_port}/?url={quote(grpc_url, safe='')}"
+    """The web viewer's url with the gRPC server to connect to (``?url=``) and the page's options."""
+    return f"http://localhost:{web_port}/?url={quote(grpc_url, safe='')}&{PageServer.page_options}"
+
+
+def rerun_env() -> dict[str, str]:
+    """This process's environment for a Rerun CLI or viewer with analytics off: ``XDG_CONFIG_HOME`` is a new
+    folder holding ``rerun/analytics.json`` (Rerun's own format; the user's settings stay as they are)."""
+    folder = Path(tempfile.mkdtemp(prefix="asrse3-rerun-"))
+    config = folder / "rerun" / "analytics.json"
+    config.parent.mkdir()
+    config.write_text(
+        json.dumps(
+            {
+                "analytics_enabled": False,
+                "analytics_id": "asrse3-analytics-off",
+                "metadata": {},
+                "config_file_path": str(config),
+                "data_dir_path": str(config.parent / "analytics"),
+            }
+        )  # fmt: skip
+    )
+    return {**os.environ, "XDG_CONFIG_HOME": str(folder), "TELEMETRY_ENABLED": "false"}
+
+
+def _free_loopback_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def has_display() -> bool:
@@ -113,23 +157,40 @@ def serve(
     import rerun as rr
 
     exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    inner = _free_loopback_port()  # the CLI's own page server; the browser sees it through PageServer
     cmd = [
-        exe, "--serve-web", "--bind", bind, "--port", str(grpc_port), "--web-viewer-port", str(web_port),
+        exe, "--serve-web", "--bind", bind, "--port", str(grpc_port), "--web-viewer-port", str(inner),
         "--server-memory-limit", memory, "--newest-first",
     ]  # fmt: skip
+    env = rerun_env()
     proc = subprocess.Popen(
         cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        env={**os.environ, "TELEMETRY_ENABLED": "false"}, start_new_session=True,
-        preexec_fn=_die_with_parent if sys.platform == "linux" else None,
+        env=env, start_new_session=True, preexec_fn=_die_with_parent if sys.platform == "linux" else None,
     )  # fmt: skip
     host = "127.0.0.1" if bind in ("127.0.0.1", "0.0.0.0", "::", "localhost") else bind
     _wait_listening(proc, host, grpc_port)
-    _wait_listening(proc, host, web_port)
+    _wait_listening(proc, host, inner)
+    try:
+        page = PageServer(bind, web_port, f"http://{host}:{inner}", grpc_port)
+    except OSError as exc:
+        proc.kill()
+        raise UsageError(
+            f"the web viewer cannot listen on {bind}:{web_port} ({exc}); set viz.web_port"
+        ) from None
     grpc_url = f"rerun+http://{host}:{grpc_port}/proxy"
     rec = rr.RecordingStream("asrse3", recording_id=run)
     rec.connect_grpc(grpc_url, default_blueprint=blueprint)
+    stop = threading.Event()
+    if blueprint is not None:
+        threading.Thread(target=_resend_blueprint, args=(rec, blueprint, stop), daemon=True).start()
     local = grpc_url.replace("127.0.0.1", "localhost")
-    return WebViewer(grpc_url, page_url(web_port, local), grpc_port, web_port, rec, proc)
+    return WebViewer(grpc_url, page_url(web_port, local), grpc_port, web_port, rec, proc, page, env, stop)
+
+
+def _resend_blueprint(rec: Any, blueprint: Any, stop: threading.Event) -> None:
+    """Every ``BLUEPRINT_SECONDS`` until ``stop``: ``blueprint`` again as the default layout."""
+    while not stop.wait(BLUEPRINT_SECONDS):
+        rec.send_blueprint(blueprint, make_active=False, make_default=True)
 
 
 VIEWER_MODES = ("auto", "desktop", "web")
@@ -169,7 +230,7 @@ def start_viewer(cfg: Any, mode: str, blueprint: Any = None) -> Viewer:
         rerun = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
         desktop = subprocess.Popen(
             [rerun, server.grpc_url], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL, start_new_session=True,
+            stderr=subprocess.DEVNULL, start_new_session=True, env=server.env,
         )  # fmt: skip
         print(f"asrse3 train: Rerun viewer started, streaming from {server.grpc_url}", file=sys.stderr)
     else:
