@@ -1,7 +1,7 @@
 """How fast pretraining learns the task, judged by the simulator: greedy actions executed from expert states.
 
     python bench/step_outcome.py --expert data/h4-xyt-10000.expert [--steps 900] [--every 150]
-                                 [--episodes 8] [--heldout-seed 1] [--checkpoint-out C] [--set KEY=VALUE ...]
+                                 [--episodes 8] [--heldout-seed 1] [--checkpoint-out C] [--out NAME.json] [--set KEY=VALUE ...]
 
 Pretrains the default run's agent on ``--expert`` (uniform expert batches, as ``asrse3 pretrain``) and, at
 step 0 and every ``--every`` steps, plays the greedy chain on two sets of expert states and executes each
@@ -12,7 +12,8 @@ its header's seed, checked against its first rows), the held-out ones from ``--e
 later one (so the expert's plan still finishes within its steps left); equivalent actions (a cube grasped
 90° away, another interchangeable cube, another spot on free floor) count as right. Reported for picks and
 places, with the reasons of the wrong ones, next to the old label agreement (greedy pixel within 2 px and
-the expert's θ bin), which counts equivalent actions as wrong. Writes bench/out/step_outcome.json.
+the expert's θ bin), which counts equivalent actions as wrong. Trains through ``Trainer.train_step``, the
+service's batch path, so ``learner.augment`` and ``learner.lr_decay`` act. Writes bench/out/step_outcome.json.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from common.transition import Observation
 from learner.algorithms import make_agent
 from learner.batches import ExpertBatches, load_expert
 from learner.checkpoint import save_checkpoint
-from learner.training import configure_torch
+from learner.training import Trainer, configure_torch
 
 ROOT = Path(__file__).resolve().parents[1]
 PIXEL_TOLERANCE = 2
@@ -80,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=8, help="expert episodes per state set")
     ap.add_argument("--heldout-seed", type=int, default=1, help="asrse3 expert --seed of the held-out states")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    ap.add_argument("--out", default="step_outcome.json", help="JSON file name in bench/out/")
     ap.add_argument("--checkpoint-out", help="also save the pretrained agent here (for asrse3 eval)")
     args = ap.parse_args(argv)
 
@@ -98,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_torch(cfg)
     agent = make_agent(cfg)
     batches = ExpertBatches(train, cfg.learner.batch_size, cfg.run.seed)
+    trainer = Trainer(agent, lambda: None, float("inf"))  # the service's batch path: augmentation, lr decay
     rows, start, loss = [], time.monotonic(), float("nan")
     for k in range(args.steps + 1):
         if k % args.every == 0 or k == args.steps:
@@ -106,13 +109,13 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(row)
             print(_line(row, args.steps), flush=True)
         if k < args.steps:
-            loss = agent.update(batches.batch(k))["loss"]
+            loss = trainer.train_step(batches.batch(k))["loss"]
     for probes in sets.values():
         close_probes(probes)
     if args.checkpoint_out:
         save_checkpoint(args.checkpoint_out, cfg, agent.state_dict(), {"step": args.steps, "version": 0})
     states = {name: len(probes) for name, probes in sets.items()}
-    write_json(OUT / "step_outcome.json", {"args": vars(args), "states": states, "rows": rows}, info)
+    write_json(OUT / args.out, {"args": vars(args), "states": states, "rows": rows}, info)
     return 0
 
 

@@ -60,7 +60,7 @@ def test_yaml_and_path_mistakes_are_one_line(tmp_path):
         (["--actors", "0"], ["actor.count must be at least 1", "got 0"]),
         (["--actors", "-1"], ["actor.count must be at least 1", "got -1"]),
         (["--set", "env.task=9z", "--set", "learner.pretrain_steps=0"], ["env.task", "unknown task '9z'"]),
-        ([], ["learner.pretrain_steps is 300", "--expert"]),
+        ([], ["learner.pretrain_steps is 100", "--expert"]),
         (["--expert", "/nonexistent/2s.expert", "--set", "learner.pretrain_steps=0"], ["does not exist"]),
         pytest.param(
             ["--set", "learner.device=cuda", "--set", "learner.pretrain_steps=0"],

@@ -15,7 +15,7 @@ agent:
   algorithm: sdqfd
 learner:
   lr: 1.0e-3
-  pretrain_steps: 300
+  pretrain_steps: 100
   weights_every: 25
   target_update: 100
   checkpoint_seconds: 60
