@@ -37,14 +37,18 @@ DATA_YELLOW, LIVE_YELLOW = 5e-4, 2.5e-3
 FIRST_FRAME_SECONDS = 45.0
 
 SERVER = """
-import sys, time
+import signal, sys, time
 from common.actions import ActionGrid
 from common.viz import blueprint
 from common.ops.webviewer import serve
 viewer = serve("webtest", int(sys.argv[1]), int(sys.argv[2]), "256MiB", blueprint([0], ActionGrid()))
+signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))  # the tests terminate it: close() still runs
 print(viewer.grpc_url, flush=True)
 print(viewer.page_url, flush=True)
-time.sleep(float(sys.argv[3]))
+try:
+    time.sleep(float(sys.argv[3]))
+finally:
+    viewer.close()
 """
 
 ROLE = """
@@ -116,7 +120,7 @@ def test_browser_renders_streamed_recording(tmp_path):
         assert yellow > 1e-4, f"no Q-map pixels in the rendered page after 100 s (screenshot {shot})"
         assert red > 1e-5, f"no chosen-bin pixels in the rendered page (screenshot {shot})"
     finally:
-        server.kill()
+        server.terminate()
         server.wait()
 
 
@@ -206,7 +210,7 @@ def test_browser_opened_late_starts_at_the_live_edge(tmp_path):
     finally:
         for proc in (stream, server):
             if proc is not None:
-                proc.kill()
+                proc.terminate()
                 proc.wait()
     print(f"first frame with data {took:.1f} s after opening the page (yellow {yellow:.4f}; {shot})")
     assert hosts - LOCAL - {""} == set(), f"the page asked outside hosts: {sorted(hosts - LOCAL)}"
@@ -241,7 +245,7 @@ def test_page_server_redirects_to_the_live_page_and_blocks_outside_hosts():
         wasm = urllib.request.urlopen(f"http://127.0.0.1:{web_port}/re_viewer_bg.wasm", timeout=30)
         assert wasm.headers["Content-Security-Policy"] == policy and wasm.read(4) == b"\0asm"
     finally:
-        server.kill()
+        server.terminate()
         server.wait()
 
 
@@ -291,7 +295,7 @@ def test_viewer_ports_listen_on_loopback_only():
             _listening(grpc_port), _listening(web_port),
         )  # fmt: skip
     finally:
-        server.kill()
+        server.terminate()
         server.wait()
 
 
