@@ -3,11 +3,12 @@
 # replay + learner + actors with `asrse3 train`. Usage:
 #   deploy/launch_local.sh [--actors N] [--config C] [--viewer] [--minutes M] [--episodes E] [--transitions T]
 #                          [other `asrse3 train` options, e.g. --set learner.pretrain_steps=500 or --rerun-save run.rrd]
-# --set overrides count for the dataset too: `--set env.task=4s` makes and trains on the 4s dataset.
+# --set overrides count for the dataset too: `--set env.task=4s` makes and trains on the 4s dataset; a task with a
+# recipe in deploy/configs/tasks/ (h4) trains with it unless --config is given.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
-config=deploy/configs/default.yaml
+config=""
 actors=2
 minutes=10
 transitions=""
@@ -21,7 +22,7 @@ while [ $# -gt 0 ]; do
     --transitions) transitions="$2"; shift 2 ;;
     --set) sets+=("--set" "$2"); extra+=("$1" "$2"); shift 2 ;;
     --set=*) sets+=("--set" "${1#--set=}"); extra+=("$1"); shift ;;
-    -h|--help) sed -n '2,6p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,7p' "$0"; exit 0 ;;
     *) extra+=("$1"); shift ;;
   esac
 done
@@ -30,7 +31,8 @@ py=.venv/bin/python
 # task, action space, image size and expert size come from the effective config (YAML + --set), so the
 # cached dataset is the run's own: `--set env.task=4s` makes and uses data/4s-xyt-2000.expert. A bad key or
 # value stops here with the one line `asrse3 train` prints (common.cli.command), before any dataset is made.
-effective="$("$py" - "$config" "${sets[@]+"${sets[@]}"}" <<'PY'
+effective_config() {
+  "$py" - "$1" "${sets[@]+"${sets[@]}"}" <<'PY'
 import sys
 from common.cli import command
 from common.config import load_config
@@ -43,7 +45,19 @@ def effective(args: list[str]) -> int:
 
 sys.exit(effective(sys.argv[1:]))
 PY
-)" || exit $?
+}
+# Without --config a task's recipe (deploy/configs/tasks/<task>.yaml, measured on this 2-core CPU) replaces
+# default.yaml when one exists for the task the --set overrides name; --set still wins over the recipe.
+if [ -z "$config" ]; then
+  config=deploy/configs/default.yaml
+  effective="$(effective_config "$config")" || exit $?
+  read -r task _ <<<"$effective"
+  if [ -f "deploy/configs/tasks/$task.yaml" ]; then
+    config="deploy/configs/tasks/$task.yaml"
+    echo "launch_local: task $task: the recipe $config" >&2
+  fi
+fi
+effective="$(effective_config "$config")" || exit $?
 read -r task space size n_default <<<"$effective"
 transitions="${transitions:-$n_default}"
 mkdir -p data
