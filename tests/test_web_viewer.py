@@ -299,6 +299,25 @@ def test_viewer_ports_listen_on_loopback_only():
         server.wait()
 
 
+@pytest.mark.parametrize("how", ["terminate", "kill"])
+def test_the_rerun_server_ends_with_its_parent(how):
+    """Closing the viewer (SIGTERM) or killing its process (SIGKILL) leaves no rerun server behind: the rerun
+    console script is a wrapper that runs the real binary as a child, which used to be orphaned."""
+    grpc_port, web_port = free_port(), free_port()
+    server = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(SERVER), str(grpc_port), str(web_port), "30"],
+        cwd=ROOT, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert server.stdout.readline().startswith("rerun+http://127.0.0.1:")
+    assert _listening(grpc_port) == ["127.0.0.1"]
+    getattr(server, how)()
+    server.wait()
+    deadline = time.monotonic() + 10.0
+    while _listening(grpc_port) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not _listening(grpc_port), f"a rerun server still listens on {grpc_port} after its parent's {how}"
+
+
 FALLBACK = """
 import sys
 from common.config import load_config

@@ -123,6 +123,17 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform == "darwin"
 
 
+def rerun_binary() -> str:
+    """The rerun CLI's own executable. The ``rerun`` console script is a Python wrapper that runs it as a child
+    (``subprocess.call``), so a signal or the parent-death signal would end the wrapper and orphan the server."""
+    import rerun_cli
+
+    binary = Path(rerun_cli.__file__).with_name("rerun.exe" if sys.platform.startswith("win") else "rerun")
+    if sys.platform == "darwin" and not binary.exists():
+        binary = Path(rerun_cli.__file__).with_name("Rerun.app") / "Contents" / "MacOS" / "Rerun"
+    return str(binary)
+
+
 def _die_with_parent() -> None:
     """In the child before exec: SIGTERM when this process dies, even by SIGKILL (Linux prctl)."""
     libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
@@ -156,7 +167,7 @@ def serve(
     child process, newest data first to a new viewer) and send it ``blueprint`` as the default layout."""
     import rerun as rr
 
-    exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    exe = rerun_binary()
     inner = _free_loopback_port()  # the CLI's own page server; the browser sees it through PageServer
     cmd = [
         exe, "--serve-web", "--bind", bind, "--port", str(grpc_port), "--web-viewer-port", str(inner),
@@ -215,7 +226,6 @@ class Viewer:
 def start_viewer(cfg: Any, mode: str, blueprint: Any = None) -> Viewer:
     """Serve the run for ``mode`` and point ``cfg.viz`` at the server; prints where to look. Without a display
     (``auto`` or ``desktop``) it serves the web viewer, with a one-line note."""
-    import shutil
 
     if mode not in VIEWER_MODES:
         raise ValueError(f"--viewer must be one of {', '.join(VIEWER_MODES)}, got {mode!r}")
@@ -227,9 +237,8 @@ def start_viewer(cfg: Any, mode: str, blueprint: Any = None) -> Viewer:
     v.enabled, v.connect = True, server.grpc_url
     desktop = None
     if mode == "desktop":
-        rerun = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
         desktop = subprocess.Popen(
-            [rerun, server.grpc_url], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+            [rerun_binary(), server.grpc_url], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL, start_new_session=True, env=server.env,
         )  # fmt: skip
         print(f"asrse3 train: Rerun viewer started, streaming from {server.grpc_url}", file=sys.stderr)
