@@ -249,7 +249,7 @@ class VizConfig:
     web_port: int = 9090  # --viewer web: port of the web viewer page
     server_memory: str = "1GiB"  # --viewer: data the gRPC server keeps for a viewer that connects late
     bind: str = "127.0.0.1"  # --viewer: the address the gRPC server and web viewer listen on (0.0.0.0: all)
-    probe_every: int = 10  # learner steps between Rerun logs of its probe: a fixed expert state's Q-maps (0: off)
+    probe_every: int = 10  # learner steps between Rerun logs of a fixed expert state's Q-maps (0: off)
 
 
 @dataclass
