@@ -226,6 +226,9 @@ class ReplayService(Service):
                 # incarnation's leaves the newer one's delivery state as it is (Delivery.accept)
                 new = self.delivery.classify(msg.actor, msg.incarnation, msg.seq, msg.boot) == NEW_INCARNATION
                 self._insert(msg, new, live=False)
+                # a stored row's version was issued by the learner: a continued run's actors, on the resumed
+                # learner's next versions, are not deferred until its first stats reach this replay
+                self.senders.learner_reported(msg.policy_version)
         for actor in list(self.delivery.actors):  # rows of older incarnations restored after newer ones
             self.storage.end_streams(actor, self.delivery.last_incarnation(actor))
         self.limiter.restore(self.inserted[SELFPLAY])

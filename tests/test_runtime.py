@@ -175,7 +175,8 @@ def test_replay_constructor_failing_after_its_session_closes_it_and_its_logs(hub
         replay.service.ReplayService(cfg)
     _wait(lambda: not list(session.info.peers_zid()), 10, "the replay's session to close")
     assert _open_files_under(tmp_path / "replay") == []  # the segment logs were closed too
-    assert sorted(p.name for p in (tmp_path / "replay").iterdir()) == ["expert", "selfplay"]
+    # the storage lock's file stays (unlocked: no open file above)
+    assert sorted(p.name for p in (tmp_path / "replay").iterdir()) == ["expert", "replay.lock", "selfplay"]
     assert _tokens(session, Keys(cfg.run.name)) == []
 
 
