@@ -28,6 +28,7 @@ __all__ = [
     "cli_command",
     "episode",
     "free_port",
+    "mask_scenes",
     "random_batch",
     "run_cli",
     "start_cli",
@@ -175,3 +176,28 @@ def runs_folder_untouched():
     after = set(runs.rglob("*")) if runs.is_dir() else set()
     new = sorted(str(p.relative_to(ROOT)) for p in after - before)
     assert not new, f"tests wrote into the repository's run folder: {new[:10]}"
+
+
+def mask_scenes(task: str, n: int, seed: int) -> list:
+    """``n`` start scenes of ``task`` (PICK states) and, after a random on-object pick, the scene holding it
+    (PLACE states): real pybullet observations for the action-mask tests."""
+    import numpy as np
+
+    from actor.env.env import make
+    from learner.agent import random_actions
+
+    env = make(task, "xyt", seed=seed)
+    rng = np.random.default_rng(seed)
+    out = []
+    try:
+        for _ in range(n):
+            obs = env.reset()
+            out.append(obs)
+            held, _, done, _ = env.step(
+                random_actions(obs.heightmap[None], env.grid, rng, tiny_config().agent)[0]
+            )
+            if held.holding and not done:
+                out.append(held)
+    finally:
+        env.close()
+    return out

@@ -10,7 +10,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
-from conftest import tiny_config
+from conftest import mask_scenes, tiny_config
 
 from actor.env import expert
 from actor.env.env import make
@@ -19,28 +19,10 @@ from common.config import EnvConfig, ExpertConfig
 from common.geometry import PICK_WINDOW, PLACE_WINDOWS
 from common.masks import PLACE_REACH, action_mask, object_pixels
 from common.transition import Observation
-from learner.agent import QActing, mask_q, random_actions
+from learner.agent import QActing, mask_q
 
 pytestmark = pytest.mark.usefixtures("keep_torch_threads")
 EXPERT_EPISODES = 50  # valid expert episodes per task
-
-
-def _scenes(task: str, n: int, seed: int) -> list[Observation]:
-    """``n`` start scenes of ``task`` and, after a PICK on an object, the scene holding it (PLACE states)."""
-    env = make(task, "xyt", seed=seed)
-    rng = np.random.default_rng(seed)
-    out: list[Observation] = []
-    try:
-        for _ in range(n):
-            obs = env.reset()
-            out.append(obs)
-            picks = random_actions(obs.heightmap[None], env.grid, rng, tiny_config().agent)
-            held, _, done, _ = env.step(picks[0])
-            if held.holding and not done:
-                out.append(held)
-    finally:
-        env.close()
-    return out
 
 
 def _window_max(hm: np.ndarray, px: int, py: int, w: int = 4) -> float:
@@ -108,7 +90,7 @@ def test_a_tensor_batch_is_masked_as_a_tensor_with_the_same_pixels():
 @pytest.mark.parametrize("architecture", ["asrse3", "fcn"])
 def test_masked_greedy_and_random_actions_land_above_objects(architecture):
     cfg = tiny_config("agent.action_mask=objects", f"model.architecture={architecture}")
-    obs = [o for task, seed in (("2s", 1), ("4s", 2), ("h2", 3)) for o in _scenes(task, 2, seed)]
+    obs = [o for task, seed in (("2s", 1), ("4s", 2), ("h2", 3)) for o in mask_scenes(task, 2, seed)]
     assert any(o.holding for o in obs) and not all(o.holding for o in obs)  # PICK and PLACE states
     rng = np.random.default_rng(4)
     off = 0
@@ -136,7 +118,7 @@ def test_masked_targets_ignore_floor_pixels():
     """The bootstrap max over s' ranges over the allowed actions only: a huge Q on the floor does not count."""
     cfg = tiny_config("agent.action_mask=objects", "agent.target=1step")
     policy = QActing(cfg)
-    obs = _scenes("2s", 1, 5)[0]
+    obs = mask_scenes("2s", 1, 5)[0]
     mask = policy._mask(obs.heightmap[None], np.array([obs.holding]))
     assert mask is not None and 0 < int(mask.sum()) < 90 * 90
     q = torch.zeros(1, 90 * 90)

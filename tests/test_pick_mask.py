@@ -7,34 +7,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import tiny_config
+from conftest import mask_scenes, tiny_config
 
-from actor.env.env import make
 from common.config import ConfigError
 from common.masks import action_mask, object_pixels
 from common.transition import Observation
-from learner.agent import QActing, random_actions
+from learner.agent import QActing
 
 pytestmark = pytest.mark.usefixtures("keep_torch_threads")
-
-
-def _scenes(task: str, n: int, seed: int) -> list[Observation]:
-    """``n`` start scenes of ``task`` (PICK states) and the scenes after a random on-object pick (PLACE)."""
-    env = make(task, "xyt", seed=seed)
-    rng = np.random.default_rng(seed)
-    out: list[Observation] = []
-    try:
-        for _ in range(n):
-            obs = env.reset()
-            out.append(obs)
-            held, _, done, _ = env.step(
-                random_actions(obs.heightmap[None], env.grid, rng, tiny_config().agent)[0]
-            )
-            if held.holding and not done:
-                out.append(held)
-    finally:
-        env.close()
-    return out
 
 
 def _on_object(o: Observation, a: np.ndarray, cfg) -> bool:  # noqa: ANN001 - a Config
@@ -44,7 +24,7 @@ def _on_object(o: Observation, a: np.ndarray, cfg) -> bool:  # noqa: ANN001 - a 
 
 def test_greedy_picks_land_on_objects_and_places_are_free():
     cfg = tiny_config("agent.action_mask=picks")
-    obs = [o for task, seed in (("4s", 1), ("h4", 2)) for o in _scenes(task, 3, seed)]
+    obs = [o for task, seed in (("4s", 1), ("h4", 2)) for o in mask_scenes(task, 3, seed)]
     picks, places = [o for o in obs if not o.holding], [o for o in obs if o.holding]
     assert picks and places
     free_picks = free_places = 0
