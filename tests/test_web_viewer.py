@@ -67,6 +67,16 @@ viz.close()
 """
 
 
+def _start_server(seconds: int) -> tuple[int, int, subprocess.Popen]:
+    """A real ``serve()`` in its own process on free ports for ``seconds``; it prints its gRPC and page urls."""
+    grpc_port, web_port = free_port(), free_port()
+    server = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(SERVER), str(grpc_port), str(web_port), str(seconds)],
+        cwd=ROOT, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    return grpc_port, web_port, server
+
+
 def _fraction(png: Path, colour: np.ndarray) -> float:
     from PIL import Image
 
@@ -79,11 +89,7 @@ def test_browser_renders_streamed_recording(tmp_path):
     playwright = pytest.importorskip("playwright.sync_api")
     if not Path(CHROMIUM).exists():
         pytest.skip("needs Debian's chromium (apt-get install -y chromium)")
-    grpc_port, web_port = free_port(), free_port()
-    server = subprocess.Popen(
-        [sys.executable, "-c", textwrap.dedent(SERVER), str(grpc_port), str(web_port), "150"],
-        cwd=ROOT, stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    grpc_port, web_port, server = _start_server(150)
     try:
         grpc_url, page = server.stdout.readline().strip(), server.stdout.readline().strip()
         assert grpc_url.startswith("rerun+http://") and f":{web_port}/?url=" in page, (grpc_url, page)
@@ -190,11 +196,7 @@ def test_browser_opened_late_starts_at_the_live_edge(tmp_path):
     pytest.importorskip("playwright.sync_api")
     if not Path(CHROMIUM).exists():
         pytest.skip("needs Debian's chromium (apt-get install -y chromium)")
-    grpc_port, web_port = free_port(), free_port()
-    server = subprocess.Popen(
-        [sys.executable, "-c", textwrap.dedent(SERVER), str(grpc_port), str(web_port), "120"],
-        cwd=ROOT, stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    grpc_port, web_port, server = _start_server(120)
     stream = None
     try:
         grpc_url = server.stdout.readline().strip()
@@ -224,11 +226,7 @@ def test_browser_opened_late_starts_at_the_live_edge(tmp_path):
 def test_page_server_redirects_to_the_live_page_and_blocks_outside_hosts():
     import urllib.request
 
-    grpc_port, web_port = free_port(), free_port()
-    server = subprocess.Popen(
-        [sys.executable, "-c", textwrap.dedent(SERVER), str(grpc_port), str(web_port), "30"],
-        cwd=ROOT, stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    grpc_port, web_port, server = _start_server(30)
     try:
         server.stdout.readline()
         page = server.stdout.readline().strip()
@@ -284,11 +282,7 @@ def _listening(port: int) -> list[str]:
 
 
 def test_viewer_ports_listen_on_loopback_only():
-    grpc_port, web_port = free_port(), free_port()
-    server = subprocess.Popen(
-        [sys.executable, "-c", textwrap.dedent(SERVER), str(grpc_port), str(web_port), "30"],
-        cwd=ROOT, stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    grpc_port, web_port, server = _start_server(30)
     try:
         assert server.stdout.readline().startswith("rerun+http://127.0.0.1:")
         assert _listening(grpc_port) == ["127.0.0.1"] and _listening(web_port) == ["127.0.0.1"], (
@@ -303,11 +297,7 @@ def test_viewer_ports_listen_on_loopback_only():
 def test_the_rerun_server_ends_with_its_parent(how):
     """Closing the viewer (SIGTERM) or killing its process (SIGKILL) leaves no rerun server behind: the rerun
     console script is a wrapper that runs the real binary as a child, which used to be orphaned."""
-    grpc_port, web_port = free_port(), free_port()
-    server = subprocess.Popen(
-        [sys.executable, "-c", textwrap.dedent(SERVER), str(grpc_port), str(web_port), "30"],
-        cwd=ROOT, stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    grpc_port, web_port, server = _start_server(30)
     assert server.stdout.readline().startswith("rerun+http://127.0.0.1:")
     assert _listening(grpc_port) == ["127.0.0.1"]
     getattr(server, how)()
