@@ -622,9 +622,13 @@ class Supervisor:
             }
             print(json.dumps(short, default=str))
         else:
+            success = (
+                f"success {summary['success_rate']:.3f} (last 100: {summary['success_rate_last_100']:.3f})"
+                if summary["episodes"]
+                else "success – (no self-play episode yet)"
+            )
             print(
-                f"episodes {summary['episodes']}  success {summary['success_rate']:.3f} "
-                f"(last 100: {summary['success_rate_last_100']:.3f})  "
+                f"episodes {summary['episodes']}  {success}  "
                 f"learner step {summary['learner'].get(LearnerStat.STEP, 0)}  {seconds / 60:.1f} min"
             )
         return RunOutcome(summary["outcome"]).exit_code
