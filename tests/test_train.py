@@ -14,9 +14,13 @@ import sys
 import time
 from pathlib import Path
 
-from conftest import ROOT, train_command
+from conftest import ROOT, tiny_config, train_command
 
+from common.config import load_config
+from common.ops.supervisor import _open_hub, prepare_run
 from common.rundir import RunDir
+from common.security import run_secret_path
+from common.transport import free_port, open_session
 
 START = re.compile(r"=== start actor-\d+ incarnation (\d+) ")  # the supervisor's line at each start
 
@@ -152,3 +156,36 @@ def test_rerun_in_the_same_folder_continues_the_run(tmp_path, expert_file):
     assert len(incarnations) == 2 and incarnations[0] >= started_ms, incarnations
     assert RunDir(run_dir).actor_incarnation(0).read_text().strip() == str(incarnations[1])
     assert after["learner"]["step"] > before["learner"]["step"]
+
+
+def test_every_role_of_a_one_host_run_is_a_client_of_its_hub(tmp_path):
+    """The run config `asrse3 train` writes makes each role a client of the supervisor's router, so any two
+    roles reach each other through it. (As peers meeting by gossip, a continued run once came up without the
+    actor-learner link: the actor waited for weights for good, both still linked to the hub.)"""
+    run_dir, port = RunDir(tmp_path / "run"), free_port()
+    prepare_run(tiny_config("run.name=ci-hub"), run_dir, port)
+    transport = load_config(run_dir.config).transport
+    assert (
+        transport.mode == "client"
+        and transport.listen == []
+        and transport.connect == [f"tcp/127.0.0.1:{port}"]
+    )
+    hub = _open_hub(load_config(run_dir.config), port, str(run_secret_path(run_dir.root)))
+    learner, actor = open_session(transport), open_session(transport)
+    try:
+        got: list[bytes] = []
+        sub = actor.declare_subscriber(
+            "asrse3/ci-hub/weights", lambda s: got.append(bytes(s.payload.to_bytes()))
+        )
+        deadline = time.monotonic() + 10.0
+        while not got and time.monotonic() < deadline:
+            learner.put("asrse3/ci-hub/weights", b"v1")
+            time.sleep(0.1)
+        sub.undeclare()
+        assert got and got[0] == b"v1", "a message from one role did not reach another through the hub"
+        for role in (learner, actor):
+            assert list(role.info.routers_zid()) == [hub.info.zid()] and not list(role.info.peers_zid())
+    finally:
+        actor.close()
+        learner.close()
+        hub.close()

@@ -195,13 +195,16 @@ def _role_argv(command: str, run_dir: RunDir) -> list[str]:
 
 
 def _open_hub(cfg: Config, port: int, run_secret: str) -> zenoh.Session:
+    """The run's router: every role is its client, so each message has one route that cannot be missing.
+    (With peers meeting by gossip, a run once lost the actor-learner link: the actor waited for weights for
+    good while both kept their links to the hub, which as a peer does not forward between peers.)"""
     from common.config import TransportConfig
     from common.transport import open_session
 
     t = cfg.transport
     return open_session(
         TransportConfig(
-            mode="peer",
+            mode="router",
             listen=[f"tcp/127.0.0.1:{port}"],
             shared_memory=t.shared_memory,
             shm_pool_mb=t.shm_pool_mb,
@@ -215,7 +218,7 @@ def prepare_run(cfg: Config, run_dir: RunDir, hub_port: int) -> Path:
     fresh run secret (``common.security.make_run_secret``: only this user can join the run's sessions)."""
     run_dir.create()
     data = cfg.to_dict()
-    data["transport"]["mode"] = "peer"
+    data["transport"]["mode"] = "client"
     data["transport"]["connect"] = [f"tcp/127.0.0.1:{hub_port}"]
     data["transport"]["listen"] = []
     data["transport"]["run_secret"] = str(make_run_secret(run_secret_path(run_dir.root)))
@@ -349,6 +352,7 @@ class Supervisor:
         self.clock = PretrainClock()
         self.saw_pretrain = self.evaluated_pretrain = self.warned = False
         self.status_logged = 0.0
+        self.shown: tuple[str, int] = ("", 0)  # (learner phase, greedy evaluations) of the last progress line
         # A rerun into the same folder continues the run: the replay restores its log, the learner resumes
         # from its checkpoint, and every actor start takes a new incarnation by the rule actors started
         # without a supervisor follow (common.identity.next_incarnation: Unix time in ms, past the last one
@@ -495,7 +499,10 @@ class Supervisor:
         }
         if self.evals.done:
             fields["greedy"] = eval_text(self.evals.done[-1])
-        progress.update(snap["episodes"] if self.budget_episodes else int(elapsed), **fields)
+        news = (str(learner.get(LearnerStat.PHASE, "-")), len(self.evals.done))  # printed at once
+        done = snap["episodes"] if self.budget_episodes else int(elapsed)
+        progress.update(done, force=news != self.shown, **fields)
+        self.shown = news
         self._log_status(fields, elapsed)
         self._warn_budget(int(learner.get(LearnerStat.STEP, 0)), elapsed)
         if not self.stop.is_set():
