@@ -1,5 +1,6 @@
 """The DDPG baseline (learner/ddpg.py): network shapes (the paper's ResNet-34 and the compact variant), the
-continuous ↔ grid scaling, the config refusals, and a learning smoke test on real 2s places."""
+continuous ↔ grid scaling, the config refusals, the snapped and masked target action, and a run through the
+service. Whether DDPG learns one real 2s place offline is bench/ddpg_places.py (about 5 minutes)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,6 @@ import pytest
 import torch
 from conftest import ROOT, run_cli, tiny_config
 
-from actor.env import expert
 from actor.env.env import make
 from actor.policy import LearnedPolicy
 from common.actions import grid_from_config
@@ -152,50 +152,6 @@ def test_the_target_critic_is_read_at_grid_valid_mask_allowed_actions():
     allowed = action_mask(batch.next_heightmap, cfg.agent, batch.next_holding)
     assert allowed[np.arange(len(indices)), indices[:, 0], indices[:, 1]].all()
     assert not allowed[:, 0, 0].any()  # the corner the unsnapped action would have been read at
-
-
-def _greedy_place_succeeds(agent: DDPGAgent, env, snap: tuple, obs) -> bool:
-    env.restore(snap)
-    return env.step(agent.act(obs).actions[0])[1] > 0
-
-
-@pytest.mark.slow
-def test_learning_smoke_on_real_2s_places():
-    """The place of a real 2s episode (the expert has picked one cube) as a one-step problem: 400 masked
-    random places executed in pybullet, about one in five on the other cube's top. The initial actor's greedy
-    place fails; trained on those places alone, after 2000 updates the critic's TD loss has halved and the
-    greedy place succeeds (in four seed and layout draws it did from update 500–1500 on, this one from 1000).
-    With the critic's action encoding at its old width-scaled 8 units neither held after 2000 updates (seed 0)."""
-    cfg = _ddpg("agent.action_mask=objects", "learner.lr=1e-3", "learner.precision=fp32")
-    torch.manual_seed(0)
-    torch.set_num_threads(1)  # the fixture restores it; several test processes share the cores
-    env, rng = make("2s", "xyt", seed=100), np.random.default_rng(0)
-    try:
-        env.reset()
-        obs, *_ = env.step(expert.pick_action(env, 0))
-        assert obs.holding
-        snap, places = env.snapshot(), []
-        for _ in range(400):
-            env.restore(snap)
-            # drawn from the 4 px pick window (holding False) around the other cube, the places this test was
-            # sized on: in the 18 px place reach of the mask about 1 in 25 random places succeeds, not 1 in 5
-            action = random_actions(obs.heightmap[None], env.grid, rng, cfg.agent, np.array([False]))[0]
-            nxt, reward, _, _ = env.step(action)
-            places.append(Transition(obs, action, reward, True, nxt, 0, False))
-        assert 0.1 < np.mean([t.reward > 0 for t in places]) < 0.4
-        data, agent = TransitionBatch.stack(places), DDPGAgent(cfg)
-        assert not _greedy_place_succeeds(agent, env, snap, obs)
-        losses = [
-            agent.update(data.index(rng.integers(0, len(data), 16)))["loss_td/critic"] for _ in range(2000)
-        ]
-        solved = _greedy_place_succeeds(agent, env, snap, obs)
-    finally:
-        env.close()
-    assert solved, "the greedy place still fails after 2000 updates"
-    assert np.mean(losses[-250:]) < 0.5 * np.mean(losses[:250]), (
-        np.mean(losses[:250]),
-        np.mean(losses[-250:]),
-    )
 
 
 @pytest.mark.slow
