@@ -229,10 +229,16 @@ def test_attacks_through_the_replay_are_counted_and_never_stored(limited_replay)
         flood.put(_valid(seq, actor="flooder"))
     stats = replay.stats()
     deadline = time.monotonic() + 20
-    while stats["rejected"].get("rate_limited", 0) + stats["sizes"]["selfplay"] - 20 < 300:
+
+    # each flood message is stored, rate-limited, or deferred as over the flooder's fair share (when the
+    # replay heard actor0 long enough before the flood to count it as an established sender)
+    def refused(stats: dict) -> int:
+        return stats["rejected"].get("rate_limited", 0) + stats["rejected"].get("over_fair_share", 0)
+
+    while refused(stats) + stats["sizes"]["selfplay"] - 20 < 300:
         assert time.monotonic() < deadline, stats
         stats = replay.stats()
-    assert stats["rejected"]["rate_limited"] >= 200 and stats["sizes"]["selfplay"] - 20 <= 100
+    assert refused(stats) >= 200 and stats["sizes"]["selfplay"] - 20 <= 100
     check_batch(replay, {0: 300})  # sampled rows are real, in-bounds transitions
     replay.stop()
     replay.start()  # the log holds no refused message, so restore works and keeps every stored transition

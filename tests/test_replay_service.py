@@ -215,7 +215,8 @@ def test_drops_and_duplicates_give_exactly_once(replay):
     assert sum(r[2] for r in results) > 0 and sum(r[3] for r in results) > 0  # faults really happened
     stats = replay.stats()
     assert stats["sizes"] == {"expert": 0, "selfplay": sum(counts)}
-    assert stats["duplicates"] > 0 and stats["rejected"] == {}
+    # a fair-share deferral is not a loss (not acknowledged, so resent; the sizes above count every row once)
+    assert stats["duplicates"] > 0 and set(stats["rejected"]) <= {"over_fair_share"}, stats
     assert stats["frames"]["selfplay"] < 2 * sum(counts)  # out-of-order resends cannot share their frame
     check_batch(replay, dict(enumerate(counts)))
     replay.stop()

@@ -17,6 +17,7 @@ from pathlib import Path
 from conftest import ROOT, tiny_config, train_command
 
 from common.config import load_config
+from common.keys import Keys
 from common.ops.supervisor import _open_hub, prepare_run
 from common.rundir import RunDir
 from common.security import run_secret_path
@@ -175,11 +176,11 @@ def test_every_role_of_a_one_host_run_is_a_client_of_its_hub(tmp_path):
     try:
         got: list[bytes] = []
         sub = actor.declare_subscriber(
-            "asrse3/ci-hub/weights", lambda s: got.append(bytes(s.payload.to_bytes()))
+            Keys("ci-hub").weights, lambda s: got.append(bytes(s.payload.to_bytes()))
         )
         deadline = time.monotonic() + 10.0
         while not got and time.monotonic() < deadline:
-            learner.put("asrse3/ci-hub/weights", b"v1")
+            learner.put(Keys("ci-hub").weights, b"v1")
             time.sleep(0.1)
         sub.undeclare()
         assert got and got[0] == b"v1", "a message from one role did not reach another through the hub"
