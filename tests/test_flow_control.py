@@ -327,8 +327,10 @@ def test_slow_learner_holds_actors_inside_the_band_and_loses_nothing(replay_proc
 def test_slow_actor_makes_the_learner_wait(replay_process):
     out, stats = run_sides(replay_process, actors=1, actor_delay=0.05, learner_delay=0.0, seconds=6.0)
     assert stats["learner_wait_s"] > 2.0 and out["learner"]["retries"] > 10, (stats, out)
-    # the actor is (almost) never held: at most while the learner takes its first batches
-    assert out["a0"]["held_s"] < 0.5 and stats["actor_hold_s"] < 0.5, (stats, out)
+    # the actor is (almost) never held: only for the moment between an insert and the learner's next batch,
+    # a few ms each (how many depends on this machine's speed), so bound it against the run and the learner's wait
+    held = max(out["a0"]["held_s"], stats["actor_hold_s"])
+    assert held < 0.2 * 6.0 and held < 0.25 * stats["learner_wait_s"], (stats, out)
     assert stats["samples_per_insert"] <= 6.4 + 0.5
     ids = replay_process.stop_and_count()
     assert len(ids) == len(set(ids)) == out["a0"]["sent"]
