@@ -157,6 +157,9 @@ class ReplayConfig:
     # stays within the band.
     spi_error: float = 0.5
     limit_actors: bool = True  # two-sided limiter: hold actors back (``flow`` hold/go) when they run ahead
+    # Sampling weight of a stalled self-play transition (one that left the scene as it was, alone or with the
+    # pick before it, or ended its episode without success) against 1 for any other; 1: uniform, the paper's
+    stalled_priority: float = 1.0
     expert_path: str = ""  # expert dataset file loaded into the expert table at start (--expert)
     storage_dir: str = ""  # segment log folder; "" means <run dir>/replay
     segment_bytes: int = 64 * 1024 * 1024  # bytes after which the replay's durable log starts a new segment
@@ -379,6 +382,11 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("config keys 'agent.mask_window' and 'agent.ddpg_noise' must be >= 0")
     if not 0.0 <= cfg.replay.expert_fraction <= 1.0:
         raise ConfigError("config key 'replay.expert_fraction' must lie in [0, 1]")
+    if not (math.isfinite(cfg.replay.stalled_priority) and cfg.replay.stalled_priority > 0):
+        raise ConfigError(
+            f"config key 'replay.stalled_priority' = {cfg.replay.stalled_priority} must be a positive number "
+            "(1: uniform sampling)"
+        )
     if cfg.model.width <= 0:
         raise ConfigError("config key 'model.width' must be positive")
     if cfg.run.success_window < 1:

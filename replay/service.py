@@ -151,6 +151,7 @@ class ReplayService(Service):
             rc.selfplay_capacity,
             rc.expert_fraction,
             expert_capacity=max(1024, scan.rows if scan else 0),
+            stalled_priority=rc.stalled_priority,
         )
         self.limiter = RateLimiter.from_config(rc, cfg.learner.batch_size)
         self._flow_lock = threading.Lock()

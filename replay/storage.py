@@ -13,6 +13,15 @@ and zero for the 6-DOF voxel counts. Batches come out float16 too; the wire deco
 - ``expert`` table: never evicted; it grows when full (loaded from a dataset file and/or expert actors).
 - ``selfplay`` table: a FIFO of ``capacity`` transitions; the oldest is evicted first.
 
+Each row is marked *stalled* when it ended its episode without success, or when it left the scene as it was
+(the same grasp state, and under ``STALL_SHARE`` of the pixels moved by ``STALL_HEIGHT_M`` or more: a cube put
+back lands a few mm off, which moves 12-20 of 8100 pixels, while picking the smallest cube moves 83, measured in
+pybullet on 4s, h4 and imh2): alone (an empty grasp) or together with
+the pick before it (a cube put back where it was picked; both rows are marked). With
+``replay.stalled_priority`` = w ≠ 1 the self-play share of a batch draws a stalled row w times as often as
+another (no importance weights: the bias toward them is the point); 1 is the paper's uniform sampling. The
+marks are computed from the rows themselves, so a restored replay recomputes them.
+
 ``ReplayStorage.sample(batch_size, phase, rng)`` draws with replacement: expert-only in ``pretrain``; in
 ``selfplay`` ``round(B·expert_fraction)`` from the expert table and the rest from self-play once both hold
 that many, uniformly over both tables before that. Gathers are vectorised.
@@ -33,18 +42,32 @@ from common.wire import SELFPLAY_TABLE as SELFPLAY
 from common.wire import TABLE_NAMES, WireSpec
 
 __all__ = ["EXPERT", "SELFPLAY", "TABLE_NAMES", "ReplayStorage", "Sampled", "Table"]
-_BOOKKEEPING = {"_obs": np.int64, "_next": np.int64, "_policy": np.int64, "_id": np.int64}
+_BOOKKEEPING = {"_obs": np.int64, "_next": np.int64, "_policy": np.int64, "_id": np.int64, "_stalled": bool}
+# a step left the scene as it was when fewer than STALL_SHARE of the pixels moved by STALL_HEIGHT_M or more
+STALL_HEIGHT_M = 0.01
+STALL_SHARE = 0.005
 
 
 @dataclass
 class _Stream:
     """The frame one actor incarnation left pending: the next_obs of its step ``t`` of ``episode``, by slot
-    and as it arrived (comparing against the arrival arrays avoids a float16 conversion)."""
+    and as it arrived (comparing against the arrival arrays avoids a float16 conversion); ``row`` and
+    ``ident``: where step ``t`` itself was stored, for a pick-and-place pair that changed nothing."""
 
     episode: int
     t: int
     slot: int
     obs: Observation
+    row: int
+    ident: int
+
+
+def _unchanged(before_hm: np.ndarray, before_holding: bool, after: Observation) -> bool:
+    """True if ``after`` has the grasp state and (see ``STALL_SHARE``) the heights of the state before."""
+    if bool(before_holding) != bool(after.holding):
+        return False
+    moved = np.abs(np.asarray(after.heightmap, np.float32) - before_hm.astype(np.float32)) >= STALL_HEIGHT_M
+    return float(moved.mean()) < STALL_SHARE
 
 
 def _grown(arr: np.ndarray, length: int) -> np.ndarray:
@@ -142,18 +165,33 @@ class Table:
         self.head += k
         self.size += k
 
+    def _pair_start(self, prev: _Stream | None, tr: Transition) -> tuple[np.ndarray, bool] | None:
+        """The (heights, holding) before the pick that ``tr``'s place completes, if that pick is stored."""
+        if prev is None or not tr.obs.holding or tr.next_obs.holding:
+            return None
+        slot = self._rows["_obs"][prev.row]
+        if self._rows["_id"][prev.row] != prev.ident or self._frames["holding"][slot]:
+            return None
+        return self._frames["heightmap"][slot].copy(), False
+
     def add(
         self, tr: Transition, *, stream: tuple[str, int], episode: int, t: int, policy_version: int = 0
     ) -> int:
         """Insert one transition of ``stream`` = (actor, incarnation); returns its insert id."""
-        pos = self._make_room(1)
         prev = self._streams.pop(stream, None)
-        if (
+        follows = (
             prev is not None
             and prev.episode == episode
             and prev.t + 1 == t
             and self._same_obs(prev.obs, tr.obs)
-        ):
+        )
+        pair = self._pair_start(prev, tr) if follows else None  # read before eviction can free its frame
+        stalled = (tr.done and tr.reward <= 0) or _unchanged(
+            np.asarray(tr.obs.heightmap), tr.obs.holding, tr.next_obs
+        )
+        pair_stalled = pair is not None and _unchanged(*pair, tr.next_obs)
+        pos = self._make_room(1)
+        if follows:
             obs_slot = prev.slot  # the stream's reference moves to this row
         else:
             if prev is not None:
@@ -162,15 +200,18 @@ class Table:
             self._write_frame(obs_slot, tr.obs)
         next_slot = int(self._alloc(1)[0])
         self._write_frame(next_slot, tr.next_obs)
+        ident = self.head
         if not tr.done:
             self._ref[next_slot] += 1
             nxt = tr.next_obs
             kept = {f.name: np.array(value(nxt, f.name)) for f in self.schema.frame_fields}
-            self._streams[stream] = _Stream(episode, t, next_slot, observation(kept))
-        ident = self.head
+            self._streams[stream] = _Stream(episode, t, next_slot, observation(kept), int(pos[0]), ident)
         rows = {f.name: np.asarray(value(tr, f.name))[None] for f in self.schema.row_fields}
         rows |= {"_obs": np.asarray([obs_slot]), "_next": np.asarray([next_slot]), "_policy": policy_version}
+        rows["_stalled"] = np.asarray([stalled or pair_stalled])
         self._write_rows(pos, rows)
+        if pair_stalled and self._rows["_id"][prev.row] == prev.ident:
+            self._rows["_stalled"][prev.row] = True
         return ident
 
     def end_streams(self, actor: str, keep_incarnation: int | None = None) -> None:
@@ -215,12 +256,27 @@ class Table:
         self._ref[obs_slots[shared]] += 1
         rows = {f.name: batch.arrays[f.name] for f in self.schema.row_fields}
         rows |= {"_obs": obs_slots, "_next": next_slots, "_policy": np.zeros(n, np.int64)}
+        rows["_stalled"] = np.zeros(n, bool)  # dataset rows (the expert's) are sampled uniformly
         self._write_rows(pos, rows)
 
     # -- reads ------------------------------------------------------------------------------------------
     def positions(self, idx: np.ndarray) -> np.ndarray:
         """Row positions of live indices 0..size-1 (0 = oldest)."""
         return (self.head - self.size + idx) % self.capacity if self.evict else idx
+
+    def stalled(self, idx: np.ndarray) -> np.ndarray:
+        """The stalled marks of live indices ``idx``."""
+        return self._rows["_stalled"][self.positions(np.asarray(idx, dtype=np.int64))]
+
+    def draw(self, k: int, rng: np.random.Generator, stalled_weight: float = 1.0) -> np.ndarray:
+        """``k`` live indices drawn with replacement, a stalled row ``stalled_weight`` times as likely."""
+        if k == 0:
+            return np.zeros(0, np.int64)
+        if stalled_weight == 1.0:
+            return rng.integers(0, self.size, k)
+        weights = np.where(self.stalled(np.arange(self.size)), stalled_weight, 1.0)
+        cum = np.cumsum(weights)
+        return np.minimum(np.searchsorted(cum, rng.random(k) * cum[-1], side="right"), self.size - 1)
 
     def gather(self, idx: np.ndarray) -> tuple[TransitionBatch, np.ndarray, np.ndarray]:
         """The transitions at live indices ``idx``: (batch with float16 images, insert ids, policy versions);
@@ -255,12 +311,20 @@ class ReplayStorage:
     """The expert and self-play tables behind one lock, and the mixing sampler."""
 
     def __init__(
-        self, spec: WireSpec, selfplay_capacity: int, expert_fraction: float, expert_capacity: int = 1024
+        self,
+        spec: WireSpec,
+        selfplay_capacity: int,
+        expert_fraction: float,
+        expert_capacity: int = 1024,
+        stalled_priority: float = 1.0,
     ):
         if not 0.0 <= expert_fraction <= 1.0:
             raise ValueError(f"replay expert_fraction must lie in [0, 1], got {expert_fraction}")
+        if not (np.isfinite(stalled_priority) and stalled_priority > 0):
+            raise ValueError(f"replay stalled_priority must be a positive number, got {stalled_priority}")
         self.spec = spec
         self.expert_fraction = expert_fraction
+        self.stalled_priority = float(stalled_priority)
         self.tables = (
             Table("expert", spec, expert_capacity, evict=False),
             Table("selfplay", spec, selfplay_capacity, evict=True),
@@ -327,7 +391,7 @@ class ReplayStorage:
                 idx_e, idx_s = draw[draw < n_exp], draw[draw >= n_exp] - n_exp
             else:
                 idx_e = rng.integers(0, n_exp, mix[0]) if mix[0] else np.zeros(0, np.int64)
-                idx_s = rng.integers(0, n_self, mix[1]) if mix[1] else np.zeros(0, np.int64)
+                idx_s = self.selfplay.draw(mix[1], rng, self.stalled_priority)
             parts = [
                 (self.tables[code].gather(idx), code)
                 for code, idx in ((EXPERT, idx_e), (SELFPLAY, idx_s))

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from conftest import episode
 
-from common.config import load_config
+from common.config import ConfigError, load_config
 from common.transition import Transition, TransitionBatch
 from common.wire import WireSpec
 from replay.ratelimit import RateLimiter
@@ -160,3 +162,77 @@ def test_service_loads_expert_dataset_and_refuses_a_mismatched_one(tmp_path):
     cfg6 = load_config(None, ["env.action_space=6dof", f"replay.storage_dir={tmp_path / 'r6'}"])
     with pytest.raises(ValueError, match="action_space is 'xyt', this run needs '6dof'"):
         ReplayService(cfg6, session=None, expert_path=str(tmp_path / "expert.ds"))
+
+
+def _played(task: str, seed: int, actions) -> list[Transition]:
+    """The self-play transitions of ``actions`` (functions of the env giving grid indices) in a real episode."""
+    from actor.env.env import make
+
+    env = make(task, seed=seed, config=load_config(None, [f"env.task={task}"]).env)
+    try:
+        obs, out = env.reset(), []
+        for i, action in enumerate(actions):
+            a = action(env)
+            nxt, reward, done, _ = env.step(a)
+            out.append(Transition(obs, np.asarray(a), reward, done, nxt, len(actions) - i, False))
+            obs = nxt
+    finally:
+        env.close()
+    return out
+
+
+def test_stalled_rows_are_the_moves_that_changed_nothing_in_pybullet():
+    from actor.env.expert import pick_action
+
+    corner = lambda env: np.array([2, 2, 0])  # noqa: E731 - the 4s scatter keeps this corner empty
+    first: dict = {}
+    same = lambda env: first.setdefault("a", pick_action(env, 0))  # noqa: E731
+    cube = lambda i: lambda env: pick_action(env, i)  # noqa: E731
+    played = {
+        "empty grasp": _played("4s", 3, [corner]),
+        "put back where picked": _played("4s", 3, [same, same]),
+        "stack": _played("4s", 3, [cube(0), cube(1)]),
+    }
+    table = Table("selfplay", SPEC, 100, evict=True)
+    for e, steps in enumerate(played.values()):
+        for t, tr in enumerate(steps):
+            table.add(tr, stream=("a", 0), episode=e, t=t)
+    assert table.stalled(np.arange(table.size)).tolist() == [True, True, True, False, False]
+    # the pair is marked only as a pair: a pick that was then placed elsewhere changed the scene
+    assert not any(tr.done for steps in played.values() for tr in steps)
+
+
+def test_a_failed_last_step_is_stalled_and_a_success_is_not():
+    table = Table("selfplay", SPEC, 100, evict=True)
+    steps = episode(np.random.default_rng(4), 3)
+    failed = [*steps[:2], dataclasses.replace(steps[2], reward=0.0)]
+    for e, eps in enumerate((steps, failed)):
+        for t, tr in enumerate(eps):
+            table.add(tr, stream=("a", 0), episode=e, t=t)
+    assert table.stalled(np.arange(6)).tolist() == [False, False, False, False, False, True]
+
+
+@pytest.mark.parametrize("weight", [1.0, 8.0])
+def test_stalled_priority_draws_stalled_rows_by_their_weight(weight):
+    storage = ReplayStorage(SPEC, 1000, expert_fraction=0.5, stalled_priority=weight)
+    rng = np.random.default_rng(5)
+    for e in range(40):  # 40 episodes of 4 steps, 10 of them failed: 10 stalled rows of 160
+        steps = episode(rng, 4)
+        if e % 4 == 0:
+            steps[-1] = dataclasses.replace(steps[-1], reward=0.0)
+        for t, tr in enumerate(steps):
+            storage.add(tr, actor="a", incarnation=0, episode=e, t=t)
+    storage.add_expert_batches([TransitionBatch.stack(episode(rng, 32, expert=True))])
+    drawn = [storage.sample(32, "selfplay", rng) for _ in range(400)]
+    self_ids = np.concatenate([s.ids[s.table == SELFPLAY] for s in drawn])
+    share = float(storage.selfplay.stalled(self_ids).mean())
+    expected = 10 * weight / (10 * weight + 150)
+    assert abs(share - expected) < 0.03, (share, expected)
+    assert all((s.table == EXPERT).sum() == 16 for s in drawn)  # the expert share is unchanged
+
+
+def test_stalled_priority_is_validated():
+    with pytest.raises(ConfigError, match="replay.stalled_priority"):
+        load_config(None, ["replay.stalled_priority=0"])
+    with pytest.raises(ValueError, match="stalled_priority"):
+        ReplayStorage(SPEC, 10, 0.5, stalled_priority=float("nan"))
