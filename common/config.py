@@ -97,6 +97,9 @@ class ModelConfig:
     # Side of the zero-padded square canvas of q1 (a multiple of 16 holding env.heightmap_size); 0: the paper's 128
     # for size paper and the FCN (which rotates it), the smallest multiple of 16 for compact (96: 0.56x the work)
     canvas: int = 0
+    # "c4": a q1 U-Net exactly equivariant to quarter turns of the scene by weight tying (learner/c4_unet.py; the
+    # plain net's channel counts, so the same work per update and a quarter of q1's weights); "none": the paper's
+    q1_symmetry: str = "none"
 
 
 @dataclass
@@ -347,6 +350,7 @@ def _validate(cfg: Config) -> None:
         "agent.algorithm": (cfg.agent.algorithm, ("sdqfd", "dqfd", "adet", "dqn", "bc", "ddpg")),
         "agent.action_mask": (cfg.agent.action_mask, ("none", "objects", "picks")),
         "learner.augment": (cfg.learner.augment, ("none", "c4", "c4_places")),
+        "model.q1_symmetry": (cfg.model.q1_symmetry, ("none", "c4")),
         "learner.lr_decay": (cfg.learner.lr_decay, ("none", "cosine", "step")),
         "agent.target": (cfg.agent.target, ("nstep", "1step")),
         "agent.margin_variant": (cfg.agent.margin_variant, ("paper", "reference")),
@@ -364,6 +368,12 @@ def _validate(cfg: Config) -> None:
     if not 2 <= cfg.env.theta_bins <= MAX_THETA_BINS:
         raise ConfigError(
             f"config key 'env.theta_bins' must lie in [2, {MAX_THETA_BINS}], got {cfg.env.theta_bins}"
+        )
+    if cfg.model.q1_symmetry == "c4" and (
+        cfg.model.architecture != "asrse3" or cfg.agent.algorithm == "ddpg"
+    ):
+        raise ConfigError(
+            "config key 'model.q1_symmetry': c4 is a q1 U-Net of the asrse3 Q learners (not fcn, not ddpg)"
         )
     if cfg.model.architecture == "fcn" and cfg.env.theta_bins != 8:
         raise ConfigError(

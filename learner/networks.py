@@ -21,6 +21,7 @@ from torch import nn
 from common.actions import grid_from_config
 from common.config import Config
 from common.transition import in_hand_channels
+from learner.c4_unet import C4Conv, C4UNetQ1
 
 PAD_SIZE = 128  # the paper's q1 canvas: the heightmap is zero-padded to 128×128 (paper appendix A)
 CANVAS_STEP = 16  # q1 pools four times by 2: a canvas side is a multiple of 16
@@ -41,6 +42,7 @@ class NetSpec:
     xyt_crop_scale: float  # input scaling of the x-y-θ q2 image; weights trained with another are wrong
     version: int = ARCH_VERSION
     canvas: int = PAD_SIZE  # side of q1's zero-padded canvas (``model.canvas``; hashed only when not 128)
+    q1_symmetry: str = "none"  # "c4": learner/c4_unet.py (``model.q1_symmetry``; hashed only when set)
 
     @property
     def head_image_channels(self) -> tuple[int, ...]:
@@ -61,6 +63,7 @@ def net_spec(cfg: Config) -> NetSpec:
         raise ValueError(f"model.width must be positive, got {cfg.model.width}")
     return NetSpec(
         canvas=q1_canvas(cfg),
+        q1_symmetry=cfg.model.q1_symmetry,
         architecture=cfg.model.architecture,
         action_space=cfg.env.action_space,
         size=cfg.model.size,
@@ -101,6 +104,8 @@ def qnet_arch(cfg: Config) -> str:
     spec = asdict(net_spec(cfg))
     if spec["canvas"] == PAD_SIZE:
         del spec["canvas"]
+    if spec["q1_symmetry"] == "none":
+        del spec["q1_symmetry"]
     blob = json.dumps(spec, sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
 
@@ -283,7 +288,11 @@ class QNetworks(nn.Module):
             q1: nn.Module = FCNQ(spec.in_hand_channels, spec.width, thetas)
             heads: list[nn.Module] = []
         else:
-            q1 = UNetQ1(spec.in_hand_channels, spec.width)
+            q1 = (
+                C4UNetQ1(ImageEncoder(spec.in_hand_channels, spec.width), spec.width)
+                if spec.q1_symmetry == "c4"
+                else UNetQ1(spec.in_hand_channels, spec.width)
+            )
             e_ch = q1.embedding_channels
             heads = [
                 QHead(c + spec.in_hand_channels, n, e_ch, spec.size, spec.width)
@@ -299,6 +308,9 @@ class QNetworks(nn.Module):
         """Store convolutions channels-last and feed q1 that way (the fast layout for bf16 on CPU)."""
         self.to(memory_format=torch.channels_last)
         self.channels_last = True
+        for m in self.modules():
+            if isinstance(m, C4Conv):  # builds its kernel on each call: told the layout to build it in
+                m.channels_last = True
         return self
 
     def pad(self, heightmap: torch.Tensor) -> torch.Tensor:
