@@ -116,6 +116,8 @@ def dataset_header(cfg: Config, seed: int) -> dict[str, Any]:
     import pybullet
 
     expert = {k: v for k, v in dataclasses.asdict(cfg.expert).items() if k not in NON_IDENTITY}
+    if not expert["canonical_theta"]:  # headers from before the key existed stay the same
+        del expert["canonical_theta"]
     config = {"env": dataclasses.asdict(cfg.env), "expert": expert, "seed": seed}
     creation = {
         "program": PROGRAM,

@@ -139,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--arm", type=_arm, action="append", required=True, metavar="NAME=KEY=VALUE[,...]")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for every arm")
     args = ap.parse_args(argv)
+    args.config = str(Path(args.config).resolve())  # asrse3 train runs from the repository root
 
     info = print_machine()
     common = [f"learner.pretrain_steps={args.pretrain_steps}", f"run.seed={args.seed}", *args.set]

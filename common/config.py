@@ -205,6 +205,9 @@ class ExpertConfig:
     move_tolerance: float = 0.005  # m, a step may move only the handled object further than this
     place_drop: float = 0.002  # m, 6-DOF places release the object this far above its support
     action_tries: int = 6  # candidate actions tried per expert step (a failed try is taken back)
+    # Canonical θ labels for square objects (cubes; x-y-θ): their grasps and floor places use θ in [0, π/2) only,
+    # the other half being the same grasp turned a quarter (a departure; false: θ anywhere in [0, π), the paper's)
+    canonical_theta: bool = False
 
 
 @dataclass
@@ -369,12 +372,6 @@ def _validate(cfg: Config) -> None:
         raise ConfigError(
             f"config key 'env.theta_bins' must lie in [2, {MAX_THETA_BINS}], got {cfg.env.theta_bins}"
         )
-    if cfg.model.q1_symmetry == "c4" and (
-        cfg.model.architecture != "asrse3" or cfg.agent.algorithm == "ddpg"
-    ):
-        raise ConfigError(
-            "config key 'model.q1_symmetry': c4 is a q1 U-Net of the asrse3 Q learners (not fcn, not ddpg)"
-        )
     if cfg.model.architecture == "fcn" and cfg.env.theta_bins != 8:
         raise ConfigError(
             "config key 'env.theta_bins': fcn rotates the heightmap to the paper's 8 θ values; set 8"
@@ -388,15 +385,11 @@ def _validate(cfg: Config) -> None:
             f"{cfg.model.architecture})"
         )
     _validate_updates(cfg)
+    _validate_departures(cfg)
     if cfg.agent.mask_window < 0 or cfg.agent.ddpg_noise < 0:
         raise ConfigError("config keys 'agent.mask_window' and 'agent.ddpg_noise' must be >= 0")
     if not 0.0 <= cfg.replay.expert_fraction <= 1.0:
         raise ConfigError("config key 'replay.expert_fraction' must lie in [0, 1]")
-    if not (math.isfinite(cfg.replay.stalled_priority) and cfg.replay.stalled_priority > 0):
-        raise ConfigError(
-            f"config key 'replay.stalled_priority' = {cfg.replay.stalled_priority} must be a positive number "
-            "(1: uniform sampling)"
-        )
     if cfg.model.width <= 0:
         raise ConfigError("config key 'model.width' must be positive")
     if cfg.run.success_window < 1:
@@ -409,6 +402,25 @@ def _validate(cfg: Config) -> None:
             "config keys 'inference.max_wait_ms', 'inference.retries', 'inference.threads', 'inference.servers' "
             f"(each >= 0) and 'inference.timeout_s' (> 0) are out of range: {inf.max_wait_ms}, {inf.retries}, "
             f"{inf.threads}, {inf.servers}, {inf.timeout_s}"
+        )
+
+
+def _validate_departures(cfg: Config) -> None:
+    """The keys that depart from the paper in the data, the network or the sampling (docs/method.md §5)."""
+    if cfg.expert.canonical_theta and cfg.env.action_space != "xyt":
+        raise ConfigError(
+            "config key 'expert.canonical_theta': folds the x-y-θ grasp angle; a 6-DOF grasp's θ sets its tilt too"
+        )
+    if cfg.model.q1_symmetry == "c4" and (
+        cfg.model.architecture != "asrse3" or cfg.agent.algorithm == "ddpg"
+    ):
+        raise ConfigError(
+            "config key 'model.q1_symmetry': c4 is a q1 U-Net of the asrse3 Q learners (not fcn, not ddpg)"
+        )
+    if not (math.isfinite(cfg.replay.stalled_priority) and cfg.replay.stalled_priority > 0):
+        raise ConfigError(
+            f"config key 'replay.stalled_priority' = {cfg.replay.stalled_priority} must be a positive number "
+            "(1: uniform sampling)"
         )
 
 

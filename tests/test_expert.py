@@ -202,3 +202,47 @@ def test_a_failed_try_is_taken_back_and_not_recorded() -> None:
     assert [s.info["grasped"] for s in decon.steps] == [k % 2 == 0 for k in range(len(decon.steps))]
     np.testing.assert_array_equal(batch.next_heightmap[:-1], batch.heightmap[1:])
     env.close()
+
+
+def _theta_bins(task: str, canonical: bool, episodes: int = 6) -> tuple[np.ndarray, list[TransitionBatch]]:
+    cfg, bins, batches = ExpertConfig(canonical_theta=canonical), [], []
+    for seed in range(episodes):
+        env = make(task, "xyt", seed=seed)
+        batch, _ = expert_episode(env, cfg)
+        env.close()
+        if batch is not None:
+            bins.append(batch.action[:, 2])
+            batches.append(batch)
+    return np.concatenate(bins), batches
+
+
+def test_canonical_theta_keeps_every_cube_label_in_the_first_quarter_turn_and_still_builds() -> None:
+    """4s holds cubes only: every pick and place label falls in bins 0..3 of 8, and the episodes are valid
+    constructions (executed again in pybullet, they rebuild the goal); without the key half fall in 4..7."""
+    plain, _ = _theta_bins("4s", canonical=False)
+    folded, batches = _theta_bins("4s", canonical=True)
+    assert len(plain) >= 20 and len(folded) >= 20
+    assert (folded < 4).all(), folded
+    assert (plain >= 4).mean() > 0.25, plain
+    env = make("4s", "xyt", seed=0)
+    try:
+        batch, _ = expert_episode(env, ExpertConfig(canonical_theta=True))
+        env.steps = 0
+        for k in range(len(batch)):
+            _, reward, done, info = env.step(batch.action[k])
+            assert info["grasped"] == bool(batch.next_holding[k]), f"step {k}: {info}"
+        assert done and reward == 1.0
+    finally:
+        env.close()
+
+
+def test_canonical_theta_is_x_y_theta_only_and_absent_from_old_headers() -> None:
+    from actor.expert_gen import dataset_header
+    from common.config import ConfigError, load_config
+
+    with pytest.raises(ConfigError, match="canonical_theta"):
+        load_config(None, ["env.action_space=6dof", "expert.canonical_theta=true"])
+    assert "canonical_theta" not in dataset_header(load_config(None), 0)["config"]["expert"]
+    assert dataset_header(load_config(None, ["expert.canonical_theta=true"]), 0)["config"]["expert"][
+        "canonical_theta"
+    ]

@@ -100,8 +100,25 @@ def pick_target(env: Any, cfg: ExpertConfig) -> int:
     return int(np.argmax(z))
 
 
-def pick_action(env: Any, target: int) -> np.ndarray:
-    """Grid action that grasps object ``target`` at its centre, jaws across its narrow side.
+def square(obj: Any) -> bool:
+    """Whether the object's footprint is a square (a cube): a grasp turned a quarter is the same grasp."""
+    hx, hy = obj.half_extents[:2]
+    return abs(hx - hy) < 1e-6
+
+
+def canonical_theta(env: Any, action: np.ndarray) -> np.ndarray:
+    """An x-y-θ action with its θ bin folded into the first half turn's bins, [0, π/2) (even bin counts)."""
+    bins = env.grid.sizes[2]
+    if bins % 2:
+        return action
+    out = np.array(action, copy=True)
+    out[2] %= bins // 2
+    return out
+
+
+def pick_action(env: Any, target: int, canonical: bool = False) -> np.ndarray:
+    """Grid action that grasps object ``target`` at its centre, jaws across its narrow side; with
+    ``canonical`` (``expert.canonical_theta``, x-y-θ) a square object's θ bin is folded into [0, π/2).
 
     6-DOF: the gripper is tilted to the object's up axis and its tool point goes ``pick_z_offset`` below
     the object's top along that axis, as the x-y-θ heuristic does straight down; on a slope the heightmap
@@ -112,7 +129,8 @@ def pick_action(env: Any, target: int) -> np.ndarray:
     pos, quat = env.object_poses()[target]
     theta = grasp_yaw(client, obj)
     if env.grid.action_space == "xyt":
-        return env.grid.from_pose(Pose(float(pos[0]), float(pos[1]), 0.0, theta))
+        action = env.grid.from_pose(Pose(float(pos[0]), float(pos[1]), 0.0, theta))
+        return canonical_theta(env, action) if canonical and square(obj) else action
     up = np.asarray(p.getMatrixFromQuaternion(quat)).reshape(3, 3)[:, 2]
     up = up if up[2] > 0 else -up
     tool = pos + (obj.half_extents[2] - env.cfg.pick_z_offset) * up
@@ -131,7 +149,9 @@ def _pick_depth_penalty(env: Any, target: int, z: np.ndarray) -> np.ndarray:
     return np.maximum(low - z, 0.0) + np.maximum(z - high, 0.0)
 
 
-def pick_candidates(env: Any, target: int, count: int, heightmap: np.ndarray) -> list[np.ndarray]:
+def pick_candidates(
+    env: Any, target: int, count: int, heightmap: np.ndarray, canonical: bool = False
+) -> list[np.ndarray]:
     """Up to ``count`` grid actions to grasp ``target``: ``pick_action`` first, then its grid neighbours
     (``heightmap``: the current observation's, which decides the x-y-θ heights).
 
@@ -139,7 +159,7 @@ def pick_candidates(env: Any, target: int, count: int, heightmap: np.ndarray) ->
     the target alone (``_pick_depth_penalty``), then by their distance from the first. 6-DOF: neighbouring
     z bins first (the 6.7 mm grid often puts the tips on a support or too high), then θ, φ, ψ.
     """
-    first = pick_action(env, target)
+    first = pick_action(env, target, canonical)
     sizes = np.asarray(env.grid.sizes)
     if env.grid.action_space == "xyt":
         r = np.arange(-PICK_SHIFT, PICK_SHIFT + 1)
@@ -151,6 +171,9 @@ def pick_candidates(env: Any, target: int, count: int, heightmap: np.ndarray) ->
         dist = np.abs(cand[:, :2] - first[:2]).sum(axis=1) + 2 * (cand[:, 2] != first[2])
         order = np.lexsort((dist, np.round(_pick_depth_penalty(env, target, z), 3)))
         ranked = [first] + [cand[k] for k in order if not np.array_equal(cand[k], first)]
+        if canonical and square(env.objects[target]):  # the neighbours' θ folded too, each action once
+            folded = {tuple(canonical_theta(env, a)): None for a in ranked}
+            ranked = [np.array(a) for a in folded]
         return ranked[:count]
     steps = [(3, 1), (3, -1), (2, 1), (2, -1), (4, 1), (4, -1), (5, 1), (5, -1), (3, 2), (3, -2)]
     out = [first]
@@ -262,7 +285,9 @@ def place_action(env: Any, cfg: ExpertConfig, held: int, hang: float) -> np.ndar
     x, y = float(free[k, 0]), float(free[k, 1])
     theta = float(env.rng.uniform(0.0, np.pi)) if thetas is None else float(thetas[ok][k])
     if env.grid.action_space == "xyt":
-        return env.grid.from_pose(Pose(x, y, 0.0, theta))
+        action = env.grid.from_pose(Pose(x, y, 0.0, theta))
+        # a square object placed at θ and θ + π/2 ends up the same: the canonical label is the first
+        return canonical_theta(env, action) if cfg.canonical_theta and square(env.objects[held]) else action
     height, normal = (0.0, np.array([0.0, 0.0, 1.0])) if ramp is None else ramp.surface(free[k])
     phi, psi = tilt_for_normal(normal, theta)
     # Too low a z is harmless: the descent stops on contact.
@@ -326,7 +351,8 @@ def deconstruct(env: Any, cfg: ExpertConfig) -> Deconstruction:
         if env.holding is None:
             primitive = "pick"
             target = pick_target(env, cfg)
-            candidates = iter(pick_candidates(env, target, cfg.action_tries, obs.heightmap))
+            picks = pick_candidates(env, target, cfg.action_tries, obs.heightmap, cfg.canonical_theta)
+            candidates = iter(picks)
             bottom = p.getAABB(env.objects[target].body, physicsClientId=env.world.client)[0][2]
         else:
             primitive = "place"
