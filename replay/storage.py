@@ -165,14 +165,14 @@ class Table:
         self.head += k
         self.size += k
 
-    def _pair_start(self, prev: _Stream | None, tr: Transition) -> tuple[np.ndarray, bool] | None:
-        """The (heights, holding) before the pick that ``tr``'s place completes, if that pick is stored."""
+    def _pair_start(self, prev: _Stream | None, tr: Transition) -> np.ndarray | None:
+        """The heights before the pick (empty-handed) that ``tr``'s place completes, if that pick is stored."""
         if prev is None or not tr.obs.holding or tr.next_obs.holding:
             return None
         slot = self._rows["_obs"][prev.row]
         if self._rows["_id"][prev.row] != prev.ident or self._frames["holding"][slot]:
             return None
-        return self._frames["heightmap"][slot].copy(), False
+        return self._frames["heightmap"][slot].copy()
 
     def add(
         self, tr: Transition, *, stream: tuple[str, int], episode: int, t: int, policy_version: int = 0
@@ -189,7 +189,7 @@ class Table:
         stalled = (tr.done and tr.reward <= 0) or _unchanged(
             np.asarray(tr.obs.heightmap), tr.obs.holding, tr.next_obs
         )
-        pair_stalled = pair is not None and _unchanged(*pair, tr.next_obs)
+        pair_stalled = pair is not None and _unchanged(pair, False, tr.next_obs)
         pos = self._make_room(1)
         if follows:
             obs_slot = prev.slot  # the stream's reference moves to this row

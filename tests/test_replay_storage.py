@@ -198,7 +198,7 @@ def test_stalled_rows_are_the_moves_that_changed_nothing_in_pybullet():
         for t, tr in enumerate(steps):
             table.add(tr, stream=("a", 0), episode=e, t=t)
     assert table.stalled(np.arange(table.size)).tolist() == [True, True, True, False, False]
-    # the pair is marked only as a pair: a pick that was then placed elsewhere changed the scene
+    # no episode ended, so every mark above came from the scene, not from the failed-episode rule
     assert not any(tr.done for steps in played.values() for tr in steps)
 
 
