@@ -173,6 +173,7 @@ class LearnerService(Service):
             self.flow = rt.enter(FlowGate(rt.session, rt.keys, "learner"))
             rt.announce()
         self.stats_timer = Periodic(STATS_SECONDS)
+        self.stats_phase = ""  # the phase of the last stats: a new phase is published at once
         self.weights_timer = Periodic(lc.weights_every, clock=lambda: self.agent.step)
 
     def _resume(self, path: str | Path) -> None:
@@ -251,6 +252,7 @@ class LearnerService(Service):
         now = time.monotonic()
         steps_per_s = (self.agent.step - window[0]) / max(now - window[1], 1e-9)
         self.runtime.publish_stats(self._stats(steps_per_s))
+        self.stats_phase = self.phase
         window[:] = [self.agent.step, now]
 
     def apply_threads(self) -> int:
@@ -294,7 +296,7 @@ class LearnerService(Service):
             prefetcher = rt.enter(self.source.prefetch(self.agent.step, max(lc.prefetch, 2)))
             self._publish_weights()
             while not (self.stop.is_set() or self._finished()):
-                if self.stats_timer.due():
+                if self.stats_timer.due() or self.phase != self.stats_phase:
                     self._publish_stats(window)
                 if self.paused:
                     self.stop.wait(0.1)

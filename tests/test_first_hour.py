@@ -162,6 +162,21 @@ def test_a_budget_that_leaves_little_self_play_is_warned_about(tmp_path, capsys)
     assert capsys.readouterr().err == ""
 
 
+def test_a_pretraining_shorter_than_a_tick_still_gets_its_line(tmp_path, capsys):
+    from common.ops.supervisor import RunStats, Supervisor
+    from common.progress import Progress
+
+    stats = RunStats()  # what the stats subscriber hears between two ticks of the progress line
+    for step, phase in [(0, "pretrain"), (9, "pretrain"), (12, "selfplay"), (13, "selfplay")]:
+        stats.on_stats("learner", "0", {"phase": phase, "step": step, "pretrain_steps": 12})
+    stats.on_stats("replay", "0", {"phase": "other"})  # only the learner has phases
+    left = stats.take_left_phases()
+    assert [(d["phase"], d["step"]) for d in left] == [("pretrain", 9)] and stats.take_left_phases() == []
+    sup = Supervisor(tiny_config("learner.pretrain_steps=12"), RunDir(tmp_path), 0, 0, 10.0, False)
+    sup._show(Progress("train", 10, interval=5.0), left[0], elapsed=3.0)
+    assert "phase=pretrain 9/12, self-play in ≈ ?" in capsys.readouterr().err and sup.saw_pretrain
+
+
 @pytest.mark.slow
 def test_short_run_shows_phase_eta_and_greedy_evaluations(short_run):
     run, err = short_run

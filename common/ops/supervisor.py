@@ -139,10 +139,17 @@ class RunStats:
         self.successes = 0
         self.recent: deque[float] = deque(maxlen=window)
         self.latest: dict[str, dict[str, Any]] = {}
+        self.left: list[
+            dict[str, Any]
+        ] = []  # learner stats of phases it entered and left since the last take
 
     def on_stats(self, role: str, ident: str, data: dict[str, Any]) -> None:
         with self.lock:
-            self.latest[f"{role}/{ident}"] = data
+            key = f"{role}/{ident}"
+            before = self.latest.get(key)
+            if key == "learner/0" and before and before.get(LearnerStat.PHASE) != data.get(LearnerStat.PHASE):
+                self.left.append(before)
+            self.latest[key] = data
             if role == "actor" and ActorStat.SUCCESS in data and data.get(ActorStat.POLICY) != "expert":
                 success = bool(data[ActorStat.SUCCESS])
                 self.episodes += 1
@@ -160,6 +167,13 @@ class RunStats:
                 "learner": learner,
                 "replay": replay,
             }
+
+    def take_left_phases(self) -> list[dict[str, Any]]:
+        """The last learner stats of each phase the learner left since the previous call, oldest first: a
+        pretraining shorter than the progress line's tick still gets its line and its greedy evaluation."""
+        with self.lock:
+            left, self.left = self.left, []
+        return left
 
 
 def open_recorder(cfg: Any, run_root: str | Path) -> MetricsRecorder:
@@ -487,9 +501,19 @@ class Supervisor:
         actors_running = [self._watch(a) for a in self.actors]
         self.recorder.flush_if_due()
         self.evals.poll()
-        snap = self.stats.snapshot()
         elapsed = time.monotonic() - t0
-        learner = snap["learner"]
+        for left in self.stats.take_left_phases():
+            self._show(progress, left, elapsed)
+        fields = self._show(progress, self.stats.snapshot()["learner"], elapsed)
+        self._log_status(fields, elapsed)
+        self._warn_budget(int(fields["step"]), elapsed)
+        if not self.stop.is_set():
+            self._check_budget(learner_running, actors_running, elapsed)
+
+    def _show(self, progress: Progress, learner: dict[str, Any], elapsed: float) -> dict[str, Any]:
+        """The progress line for these learner stats, at once when its phase or greedy evaluations are new;
+        returns its fields."""
+        snap = self.stats.snapshot()
         fields: dict[str, Any] = {
             "episodes": snap["episodes"],
             "success": round(snap["success_rate_window"], 3) if snap["episodes"] else "–",
@@ -503,10 +527,7 @@ class Supervisor:
         done = snap["episodes"] if self.budget_episodes else int(elapsed)
         progress.update(done, force=news != self.shown, **fields)
         self.shown = news
-        self._log_status(fields, elapsed)
-        self._warn_budget(int(learner.get(LearnerStat.STEP, 0)), elapsed)
-        if not self.stop.is_set():
-            self._check_budget(learner_running, actors_running, elapsed)
+        return fields
 
     def _subscribe_stats(self, hub: zenoh.Session) -> zenoh.Subscriber:
         from common.wire import WireError, decode_stats
