@@ -177,32 +177,39 @@ def judge(probe: Probe, action: np.ndarray) -> Verdict:
 
 
 class _Recorder:
-    """A ``BlockEnv`` seen by the deconstruction expert, recording the snapshot and structure after every
-    step it keeps: a step the expert takes back with ``restore`` is dropped again."""
+    """A ``BlockEnv`` seen by the deconstruction expert, recording the snapshot after every step it keeps: a
+    step the expert takes back with ``restore`` is dropped again. The structures are read afterwards
+    (``structures``): reading one runs pybullet's collision detection, whose contact cache changes later
+    physics, so reading them during the episode made it differ from the one ``asrse3 expert`` wrote."""
 
     def __init__(self, env: Any, separation: float) -> None:
         self._env, self._separation = env, separation
-        self.kept: list[tuple[tuple, Structure]] = []
+        self.kept: list[tuple] = []
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._env, name)
 
-    def _record(self) -> None:
-        self.kept.append((self._env.snapshot(), structure(self._env, self._separation)))
-
     def reset_goal(self) -> Observation:
         obs = self._env.reset_goal()
-        self._record()
+        self.kept.append(self._env.snapshot())
         return obs
 
     def step(self, action: np.ndarray) -> tuple:
         out = self._env.step(action)
-        self._record()
+        self.kept.append(self._env.snapshot())
         return out
 
     def restore(self, snap: tuple) -> None:
         self._env.restore(snap)
         self.kept.pop()
+
+    def structures(self) -> list[Structure]:
+        """The structure of every kept state, in order (each snapshot restored in turn)."""
+        out = []
+        for snap in self.kept:
+            self._env.restore(snap)
+            out.append(structure(self._env, self._separation))
+        return out
 
 
 def episode_probes(env_cfg: EnvConfig, expert_cfg: ExpertConfig, seed: int) -> list[Probe]:
@@ -219,8 +226,7 @@ def episode_probes(env_cfg: EnvConfig, expert_cfg: ExpertConfig, seed: int) -> l
         env.close()
         return []
     # kept[i] is deconstruction state D_i; construction row r has step_left j, state D_{j+1}, next D_j.
-    snaps = [s for s, _ in rec.kept]
-    structures = [st for _, st in rec.kept]
+    snaps, structures = rec.kept, rec.structures()
     probes = []
     for r in range(len(batch.step_left)):
         j = int(batch.step_left[r])

@@ -81,3 +81,38 @@ def test_a_quarter_turned_cube_grasp_and_another_cube_are_right(probes):
     brick = next(k for k, o in enumerate(env.objects) if o.kind == "brick")
     env.restore((*first.snapshot[:2], 0, first.obs))
     assert not judge(first, pick_action(env, brick)).right
+
+
+def test_the_probes_replay_the_episode_the_dataset_holds(tmp_path):
+    """Reading a state's structure runs pybullet's collision detection, whose contact cache changes later
+    physics: read during the episode, it made seed 0's canonical h4 episode end differently from the file."""
+    from conftest import run_cli
+
+    from actor.expert_gen import episode_seed
+    from common.config import config_from_dict
+    from learner.batches import load_expert
+
+    out = tmp_path / "canon.expert"
+    sets = ["--set", "expert.canonical_theta=true"]
+    done = run_cli(
+        "expert",
+        "--task",
+        "h4",
+        "--transitions",
+        "10",
+        "--seed",
+        "0",
+        "--workers",
+        "1",
+        "--out",
+        str(out),
+        *sets,
+    )
+    assert done.returncode == 0, done.stderr
+    header, data = load_expert(out)
+    cfg = config_from_dict({"env": header["config"]["env"], "expert": header["config"]["expert"]})
+    assert cfg.expert.canonical_theta
+    replayed = episode_probes(cfg.env, cfg.expert, episode_seed(0, 0))
+    assert len(replayed) == 10
+    np.testing.assert_array_equal(np.stack([pr.action for pr in replayed]), data.action[:10])
+    close_probes(replayed)
