@@ -59,3 +59,14 @@ def test_missing_and_malformed_files(tmp_path):
     bad.write_text("- 1\n- 2\n")
     with pytest.raises(ConfigError, match="mapping"):
         load_config(bad)
+
+
+def test_every_shipped_config_loads_and_a_task_recipe_is_for_its_task():
+    from conftest import ROOT
+
+    configs = sorted((ROOT / "deploy/configs").rglob("*.yaml"))
+    assert len(configs) >= 8
+    for path in configs:
+        cfg = load_config(str(path), [])
+        if path.parent.name == "tasks":  # launch_local.sh picks tasks/<task>.yaml by the task's name
+            assert (cfg.env.task, cfg.run.name) == (path.stem, path.stem), path
