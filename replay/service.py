@@ -530,6 +530,7 @@ class ReplayService(Service):
             ReplayStat.FLOW: self.flow.state,
             ReplayStat.EPISODES: len(self.episodes),
             ReplayStat.FRAMES: {t.name: t.frames_live for t in self.storage.tables},
+            ReplayStat.STALLED_SHARE: self.storage.stalled_share(),
             ReplayStat.LOG_RECORDS: [lg.records for lg in self.logs],
             ReplayStat.LOG_DAMAGE: self._per_log(lambda lg: len(lg.damage)),
             ReplayStat.LOG_TORN: self._per_log(lambda lg: lg.cut),

@@ -342,6 +342,12 @@ class ReplayStorage:
     def sizes(self) -> dict[str, int]:
         return {t.name: t.size for t in self.tables}
 
+    def stalled_share(self) -> float:
+        """The share of live self-play rows marked stalled (0 while the table is empty)."""
+        with self.lock:
+            n = self.selfplay.size
+            return float(self.selfplay.stalled(np.arange(n)).mean()) if n else 0.0
+
     def add(
         self, tr: Transition, *, actor: str, incarnation: int, episode: int, t: int, policy_version: int = 0
     ) -> int:

@@ -223,6 +223,7 @@ def test_stalled_priority_draws_stalled_rows_by_their_weight(weight):
         for t, tr in enumerate(steps):
             storage.add(tr, actor="a", incarnation=0, episode=e, t=t)
     storage.add_expert_batches([TransitionBatch.stack(episode(rng, 32, expert=True))])
+    assert storage.stalled_share() == 10 / 160  # the replay's stats report it (expert rows are never stalled)
     drawn = [storage.sample(32, "selfplay", rng) for _ in range(400)]
     self_ids = np.concatenate([s.ids[s.table == SELFPLAY] for s in drawn])
     share = float(storage.selfplay.stalled(self_ids).mean())
