@@ -2,7 +2,8 @@
 # compact network and lr, with what the h4 measurements favoured (docs/experiments.md, "h4 on two cores"):
 # 10 000 expert transitions, a 10x margin weight (the imitation term fits the expert's picks and places
 # faster per update), and 4000 pretraining updates (about 10 min on the learner's two threads on an AVX-512
-# CPU, 25-30 min on an AVX2-only one), then self-play for the rest. deploy/configs/paper-xyt.yaml keeps the paper's recipe.
+# CPU, 25-30 min on an AVX2-only one), then self-play for the rest.
+# deploy/configs/paper-xyt.yaml keeps the paper's recipe.
 run:
   name: h4
   out_dir: runs
