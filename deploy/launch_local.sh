@@ -4,7 +4,7 @@
 #   deploy/launch_local.sh [--actors N] [--config C] [--viewer] [--minutes M] [--episodes E] [--transitions T]
 #                          [other `asrse3 train` options, e.g. --set learner.pretrain_steps=500 or --rerun-save run.rrd]
 # --set overrides count for the dataset too: `--set env.task=4s` makes and trains on the 4s dataset; a task with a
-# recipe in deploy/configs/tasks/ (h4, imh2) trains with it unless --config is given.
+# recipe in deploy/configs/tasks/ (h4, imh2, ramp-4h1) trains with it unless --config is given.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
