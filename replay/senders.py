@@ -13,8 +13,9 @@ messages (issue 23, docs/security.md's threat table):
   otherwise make every later incarnation of that id stale, for good.
 - **policy versions**: at most ``VERSION_SLACK`` above the newest version the learner reported on
   ``stats/learner/0`` (the actors' weights gate allows the same lead). Until the replay has heard the
-  learner, a transition above ``VERSION_SLACK`` is deferred (not acknowledged: its actor resends it), so a
-  forged version can reach neither the tables nor ``episodes.csv`` nor the learner's policy lag.
+  learner, or while the learner's last report may lag its weights (up to ``LAG_VERSIONS`` ahead), a
+  transition above that is deferred (not acknowledged: its actor resends it); further ahead it is refused.
+  So a forged version can reach neither the tables nor ``episodes.csv`` nor the learner's policy lag.
 - **fair share**: a self-play sender that inserted more than ``FAIR_FACTOR`` times the median of the other
   established self-play senders (heard for at least ``FAIR_WINDOW_S`` and within ``SEEN_S``; so a sender
   alone, or beside actors that just started, is never capped), and more than ``FAIR_FLOOR``, in the last
@@ -39,6 +40,9 @@ from replay.admission import MAX_SENDERS
 
 INCARNATION_AHEAD_MS = 10 * 60 * 1000  # clock skew an incarnation may show over the replay's clock
 VERSION_SLACK = 16  # policy versions a transition may be ahead of the learner's newest report
+# The learner reports its version once a second, and a small net may publish more than VERSION_SLACK weights
+# in that second: a transition up to this far ahead is deferred (resent until the report catches up), not refused.
+LAG_VERSIONS = 4096
 FAIR_WINDOW_S = 5.0  # seconds over which each self-play sender's inserts are counted
 FAIR_FACTOR = 2.0  # a sender may insert this many times the median of the others
 FAIR_FLOOR = 32  # ... and always this many per window
@@ -107,15 +111,16 @@ class SenderChecks:
         newest = self.learner_version
         if version <= (newest or 0) + VERSION_SLACK:
             return None
-        if newest is None:
+        if newest is None or version <= newest + LAG_VERSIONS:
+            heard = "before the replay heard" if newest is None else f"above {newest} + {VERSION_SLACK},"
             return Verdict(
                 "policy_version_unverified",
-                f"policy_version {version} before the replay heard the learner's newest version",
+                f"policy_version {version} {heard} the learner's newest version",
                 False,
             )
         return Verdict(
             "policy_version_ahead",
-            f"policy_version {version} is above the learner's newest version {newest} + {VERSION_SLACK}",
+            f"policy_version {version} is above the learner's newest version {newest} + {LAG_VERSIONS}",
             True,
         )
 

@@ -176,14 +176,20 @@ def test_a_policy_version_above_the_learners_is_not_stored_nor_recorded(tmp_path
             time.sleep(0.05)
         forged = replay.ingest([(replay.keys.transitions("1"), m) for m in _messages("1", 3, version=10**12)])
         honest = replay.ingest([(replay.keys.transitions("2"), m) for m in _messages("2", 3, version=5)])
+        # weights published faster than the learner's once-a-second report: deferred until it catches up
+        fast = replay.ingest([(replay.keys.transitions("3"), m) for m in _messages("3", 1, version=30)])
+        assert not fast.acks and not fast.refused
+        replay.senders.learner_reported(20)
+        caught_up = replay.ingest([(replay.keys.transitions("3"), m) for m in _messages("3", 1, version=30)])
+        assert sum(len(s) for s in caught_up.acks.values()) == 1
     finally:
         learner.close()
         replay.close()
-    assert replay.senders.learner_version == 5
+    assert replay.senders.learner_version == 20
     assert not forged.acks and "above the learner's newest version 5" in next(iter(forged.refused.values()))
     assert sum(len(s) for s in honest.acks.values()) == 3
-    assert replay.rejected["policy_version_unverified"] == 3 and replay.rejected["policy_version_ahead"] == 3
-    assert read_episodes(run_dir.episodes)["policy_version"].tolist() == [5]
+    assert replay.rejected["policy_version_unverified"] == 4 and replay.rejected["policy_version_ahead"] == 3
+    assert read_episodes(run_dir.episodes)["policy_version"].tolist() == [5, 30]
 
 
 def _honest(session, keys: Keys, stop: threading.Event, acked: list[int]) -> None:
