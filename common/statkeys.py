@@ -62,9 +62,8 @@ class ReplayStat:
     FLOW = "flow"  # the flow state now: "hold" or "go"
     EPISODES = "episodes"  # self-play episode records in the run folder's episodes.csv
     FRAMES = "frames"
-    STALLED_SHARE = (
-        "stalled_share"  # live self-play rows that changed nothing or failed (replay.stalled_priority)
-    )
+    # the share of live self-play rows that changed nothing or failed (what replay.stalled_priority weighs)
+    STALLED_SHARE = "stalled_share"
     LOG_RECORDS = "log_records"
     # Segment-log damage found when the tables were restored, per table (``asrse3 status`` shows it when non-zero):
     LOG_DAMAGE = "log_damage"  # stretches of bytes skipped (torn tails included)

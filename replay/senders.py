@@ -111,13 +111,12 @@ class SenderChecks:
         newest = self.learner_version
         if version <= (newest or 0) + VERSION_SLACK:
             return None
-        if newest is None or version <= newest + LAG_VERSIONS:
-            heard = "before the replay heard" if newest is None else f"above {newest} + {VERSION_SLACK},"
-            return Verdict(
-                "policy_version_unverified",
-                f"policy_version {version} {heard} the learner's newest version",
-                False,
-            )
+        if newest is None:
+            detail = f"policy_version {version} before the replay heard the learner's newest version"
+            return Verdict("policy_version_unverified", detail, False)
+        if version <= newest + LAG_VERSIONS:
+            detail = f"policy_version {version} is above the learner's last report {newest} + {VERSION_SLACK}"
+            return Verdict("policy_version_unverified", f"{detail}: deferred until a newer report", False)
         return Verdict(
             "policy_version_ahead",
             f"policy_version {version} is above the learner's newest version {newest} + {LAG_VERSIONS}",

@@ -93,21 +93,8 @@ def test_the_probes_replay_the_episode_the_dataset_holds(tmp_path):
     from learner.batches import load_expert
 
     out = tmp_path / "canon.expert"
-    sets = ["--set", "expert.canonical_theta=true"]
-    done = run_cli(
-        "expert",
-        "--task",
-        "h4",
-        "--transitions",
-        "10",
-        "--seed",
-        "0",
-        "--workers",
-        "1",
-        "--out",
-        str(out),
-        *sets,
-    )
+    args = "expert --task h4 --transitions 10 --seed 0 --workers 1 --set expert.canonical_theta=true".split()
+    done = run_cli(*args, "--out", str(out))
     assert done.returncode == 0, done.stderr
     header, data = load_expert(out)
     cfg = config_from_dict({"env": header["config"]["env"], "expert": header["config"]["expert"]})

@@ -139,9 +139,8 @@ class RunStats:
         self.successes = 0
         self.recent: deque[float] = deque(maxlen=window)
         self.latest: dict[str, dict[str, Any]] = {}
-        self.left: list[
-            dict[str, Any]
-        ] = []  # learner stats of phases it entered and left since the last take
+        # the last learner stats of each phase the learner entered and left since the last take
+        self.left: list[dict[str, Any]] = []
 
     def on_stats(self, role: str, ident: str, data: dict[str, Any]) -> None:
         with self.lock:
