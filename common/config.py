@@ -66,7 +66,8 @@ class EnvConfig:
     close_steps: int = 25  # cap; closing ends early when the fingers stall
     lift_steps: int = 12  # simulated steps of the lift back to the pre-pose
     finger_speed: float = 0.5  # m/s per finger
-    grip_force: float = 5.0  # N per finger
+    # N per finger: at 5 N one finger pushing a cube on a slope stalled before the other touched it
+    grip_force: float = 40.0
     gripper_max_force: float = 500.0  # N of the constraints that move the gripper and hold the grasp
     # Initial placement and goal structures (docs/environment.md §3, §6.1; tasks engineer)
     scatter_padding: float = 0.045  # border padding of object centres

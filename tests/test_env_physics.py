@@ -146,3 +146,28 @@ def test_squeezing_two_stacked_objects_holds_the_upper_one(world):
     # top − 1.5 cm puts the finger tips 3 mm below the lower cube's top: the jaws squeeze both.
     held, _ = gripper.pick(Pose(0.5, 0.0, 0.042 - 0.015, 0.0), [lower, upper])
     assert held is upper
+
+
+@pytest.mark.parametrize(("task", "space", "seeds"), [("ramp-4h1", "6dof", 15), ("imh2", "xyt", 20)])
+def test_the_experts_centre_grasps_hold_on_the_ramp_and_the_roof(task, space, seeds):
+    """Each object's centre grasp (``expert.pick_action``) in scattered construction scenes holds that object.
+    At 5 N per finger 13 of 120 ramp-4h1 and 5 of 90 imh2 grasps closed on nothing (one finger stalled
+    against the object before the other touched it); at 40 N 1 of 120 and 0 of 90."""
+    from actor.env.env import make
+    from actor.env.expert import pick_action
+
+    cfg = EnvConfig(task=task, action_space=space)
+    held = tried = 0
+    for seed in range(seeds):
+        env = make(task, space, seed=1000 + seed, config=cfg)
+        try:
+            env.reset()
+            for i, obj in enumerate(env.objects):
+                snap = env.snapshot()
+                env.step(pick_action(env, i))
+                held += env.holding is not None and env.holding.body == obj.body
+                tried += 1
+                env.restore(snap)
+        finally:
+            env.close()
+    assert tried - held <= 2, f"{tried - held} of {tried} centre grasps on {task} held nothing"

@@ -188,9 +188,9 @@ def test_ctrl_c_keeps_finished_episodes(tmp_path: Path) -> None:
 
 
 def test_a_failed_try_is_taken_back_and_not_recorded() -> None:
-    """imran seed 2: one expert step needs a second candidate. Only the kept try is recorded: the episode
+    """h4 seed 19: one expert step needs a second candidate. Only the kept try is recorded: the episode
     is valid, each recorded state is the one the previous kept step led to, and g alternates."""
-    env = make("imran", seed=2)
+    env = make("h4", seed=19)
     tries = []
     step = env.step
     env.step = lambda action, primitive=None: tries.append(np.array(action)) or step(action, primitive)
