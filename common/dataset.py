@@ -179,6 +179,17 @@ def _header_identity(header: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in header.items() if k != "creation"}
 
 
+def _header_differences(file: Any, run: Any, key: str = "") -> list[str]:
+    """The dotted keys where two headers differ, each with both values (the first 5): what a refused resume
+    names, e.g. ``config.env.grip_force (file 5.0, run 40.0)``."""
+    if isinstance(file, dict) and isinstance(run, dict):
+        out = []
+        for k in sorted(file.keys() | run.keys(), key=str):
+            out += _header_differences(file.get(k), run.get(k), f"{key}.{k}" if key else str(k))
+        return out[:5]
+    return [] if file == run else [f"{key} (file {file!r}, run {run!r})"]
+
+
 class DatasetWriter:
     """Appends TransitionBatch chunks to a dataset file; each ``append`` is one durable chunk.
 
@@ -197,9 +208,12 @@ class DatasetWriter:
         self.chunks: list[ChunkInfo] = []
         if resume and self.path.exists() and self.path.stat().st_size > 0:
             scan = scan_dataset(self.path)
-            if _header_identity(scan.header) != _header_identity(msgpack.unpackb(msgpack.packb(self.header))):
+            differ = _header_differences(
+                _header_identity(scan.header), _header_identity(msgpack.unpackb(msgpack.packb(self.header)))
+            )
+            if differ:
                 raise DatasetError(
-                    f"cannot resume '{self.path}': its header differs from this run's "
+                    f"cannot resume '{self.path}': its header differs from this run's in {'; '.join(differ)} "
                     f"(file: task={scan.header.get('task')!r}, action_space={scan.header.get('action_space')!r}); "
                     "use another --out or delete the file"
                 )

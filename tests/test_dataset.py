@@ -136,6 +136,10 @@ def test_resume_refuses_a_different_header(tmp_path: Path) -> None:
     other = make_header("4s", "xyt", {"env": {"task": "4s"}}, {})
     with pytest.raises(DatasetError, match=r"cannot resume .*d\.expert"):
         DatasetWriter(path, other, resume=True)
+    # a config that differs in one physics key names that key and both values
+    grip = make_header("2s", "xyt", {"env": {"task": "2s", "grip_force": 40.0}}, {"program": "test"})
+    with pytest.raises(DatasetError, match=r"config\.env\.grip_force \(file None, run 40\.0\)"):
+        DatasetWriter(path, grip, resume=True)
 
 
 DATA = Path(__file__).parent / "data"

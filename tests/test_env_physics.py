@@ -151,8 +151,8 @@ def test_squeezing_two_stacked_objects_holds_the_upper_one(world):
 @pytest.mark.parametrize(("task", "space", "seeds"), [("ramp-4h1", "6dof", 15), ("imh2", "xyt", 20)])
 def test_the_experts_centre_grasps_hold_on_the_ramp_and_the_roof(task, space, seeds):
     """Each object's centre grasp (``expert.pick_action``) in scattered construction scenes holds that object.
-    At 5 N per finger 13 of 120 ramp-4h1 and 5 of 90 imh2 grasps closed on nothing (one finger stalled
-    against the object before the other touched it); at 40 N 1 of 120 and 0 of 90."""
+    At 5 N per finger one finger stalled against the object before the other touched it, and 14 of 120
+    ramp-4h1 and 8 of 90 imh2 grasps closed on nothing (bench/grasp_reliability.py); at 40 N none did."""
     from actor.env.env import make
     from actor.env.expert import pick_action
 

@@ -1,8 +1,8 @@
 # The ramp-4h1 recipe of `deploy/launch_local.sh --set env.task=ramp-4h1 --minutes 55` on a 2-core CPU: the h4
 # recipe (deploy/configs/tasks/h4.yaml) in the 6-DOF action space the ramp tasks need. Measured 2026-12-24
-# (docs/experiments.md, "ramp-4h1 in 6-DOF with the h4 recipe"): greedy 30/50 after 55 minutes, where 2000
-# transitions and 400 pretraining updates (a reduced run) gave 4/20. deploy/configs/paper-6dof.yaml keeps
-# the paper's recipe.
+# (docs/experiments.md, "The grip force, and ramp-4h1 again"): greedy 44/50 = 0.88 after 55 minutes with the
+# gripper at 40 N per finger (30/50 at the former 5 N; a reduced run of 2000 transitions and 400 pretraining
+# updates gave 4/20). deploy/configs/paper-6dof.yaml keeps the paper's recipe.
 run:
   name: ramp-4h1
   out_dir: runs
