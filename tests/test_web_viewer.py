@@ -353,3 +353,30 @@ def test_rerun_save_defaults_to_the_run_folder(tmp_path):
     cfg = load_config(None, [])
     prepare_viz(cfg, tmp_path / "recordings", None, "elsewhere/x.rrd")
     assert cfg.viz.save == str(Path("elsewhere/x.rrd").resolve())
+
+
+def test_resending_the_layout_does_not_grow_the_supervisors_threads(monkeypatch):
+    """Resending the default layout every ``BLUEPRINT_SECONDS`` keeps one blueprint stream: the thread count of
+    the process stays flat over 40 resends (``rec.send_blueprint`` added two threads per call, and the 680
+    of a 55-minute run kept the supervisor from exiting)."""
+    from common.actions import ActionGrid
+    from common.ops import webviewer
+    from common.viz import blueprint
+
+    def threads() -> int:
+        return int(
+            next(
+                x for x in Path("/proc/self/status").read_text().splitlines() if x.startswith("Threads:")
+            ).split()[1]
+        )
+
+    monkeypatch.setattr(webviewer, "BLUEPRINT_SECONDS", 0.05)
+    viewer = webviewer.serve("threadtest", free_port(), free_port(), "64MiB", blueprint([0], ActionGrid()))
+    try:
+        time.sleep(0.5)
+        before = threads()
+        time.sleep(2.0)
+        after = threads()
+    finally:
+        viewer.close()
+    assert after - before < 6, f"{after - before} threads more after about 40 layout resends"

@@ -199,9 +199,29 @@ def serve(
 
 
 def _resend_blueprint(rec: Any, blueprint: Any, stop: threading.Event) -> None:
-    """Every ``BLUEPRINT_SECONDS`` until ``stop``: ``blueprint`` again as the default layout."""
+    """Every ``BLUEPRINT_SECONDS`` until ``stop``: ``blueprint`` again as the default layout.
+
+    Through one blueprint stream of our own, logged into again each time: ``rec.send_blueprint`` makes a new
+    native blueprint stream per call that is never freed (two threads each; 680 threads after 55 minutes),
+    and the supervisor's exit then flushed every one of them and did not end. This uses the rerun 0.41
+    internals that ``send_blueprint`` itself calls (pinned <0.42 in pyproject.toml)."""
+    import rerun_bindings
+    from rerun.recording_stream import RecordingStream, get_application_id
+
+    layout = blueprint.to_blueprint()
+    stream = RecordingStream._from_native(
+        rerun_bindings.new_blueprint(
+            application_id=get_application_id(recording=rec),
+            make_default=False,
+            make_thread_default=False,
+            default_enabled=True,
+        )
+    )
+    memory = stream.memory_recording()
     while not stop.wait(BLUEPRINT_SECONDS):
-        rec.send_blueprint(blueprint, make_active=False, make_default=True)
+        stream.set_time("blueprint", sequence=0)
+        layout._log_to_stream(stream)
+        rerun_bindings.send_blueprint(memory.storage, False, True, recording=rec.to_native())
 
 
 VIEWER_MODES = ("auto", "desktop", "web")
