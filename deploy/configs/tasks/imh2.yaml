@@ -1,7 +1,8 @@
 # The imh2 recipe of `deploy/launch_local.sh --set env.task=imh2 --minutes 55` on a 2-core CPU: the h4 recipe
 # (deploy/configs/tasks/h4.yaml) unchanged. Measured 2026-12-24 (docs/experiments.md, "imh2 with the h4
 # recipe"): greedy 22/50 after 55 minutes, where 2000 transitions and 600 pretraining updates (a reduced
-# run) gave 0/30. deploy/configs/paper-xyt.yaml keeps the paper's recipe.
+# run) gave 0/30; with the gripper at 40 N per finger (was 5 N) one run gave 13/50 ("The grip force, and
+# ramp-4h1 again"). deploy/configs/paper-xyt.yaml keeps the paper's recipe.
 run:
   name: imh2
   out_dir: runs
