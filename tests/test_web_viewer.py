@@ -355,28 +355,39 @@ def test_rerun_save_defaults_to_the_run_folder(tmp_path):
     assert cfg.viz.save == str(Path("elsewhere/x.rrd").resolve())
 
 
-def test_resending_the_layout_does_not_grow_the_supervisors_threads(monkeypatch):
-    """Resending the default layout every ``BLUEPRINT_SECONDS`` keeps one blueprint stream: the thread count of
-    the process stays flat over 40 resends (``rec.send_blueprint`` added two threads per call, and the 680
-    of a 55-minute run kept the supervisor from exiting)."""
+def test_resending_the_layout_does_not_grow_the_supervisors_threads():
+    """Each resend of the default layout reaches the run's stream, and the process's thread count stays flat
+    over them (``rec.send_blueprint`` added two threads per call, and the 680 of a 55-minute run kept the
+    supervisor from exiting)."""
+    import threading
+
+    import rerun as rr
+
     from common.actions import ActionGrid
     from common.ops import webviewer
     from common.viz import blueprint
 
     def threads() -> int:
-        return int(
-            next(
-                x for x in Path("/proc/self/status").read_text().splitlines() if x.startswith("Threads:")
-            ).split()[1]
-        )
+        status = Path("/proc/self/status").read_text().splitlines()
+        return int(next(x for x in status if x.startswith("Threads:")).split()[1])
 
-    monkeypatch.setattr(webviewer, "BLUEPRINT_SECONDS", 0.05)
-    viewer = webviewer.serve("threadtest", free_port(), free_port(), "64MiB", blueprint([0], ActionGrid()))
+    rec = rr.RecordingStream("asrse3", recording_id="threadtest")
+    memory = rec.memory_recording()
+    layout = blueprint([0], ActionGrid())
+    rec.send_blueprint(layout)  # one layout's size, for scale
+    rec.flush()
+    one = len(memory.drain_as_bytes())
+    stop, before = threading.Event(), threads()
+    sender = threading.Thread(target=webviewer._resend_blueprint, args=(rec, layout, stop))
+    webviewer.BLUEPRINT_SECONDS, seconds = 0.05, webviewer.BLUEPRINT_SECONDS
     try:
-        time.sleep(0.5)
-        before = threads()
-        time.sleep(2.0)
-        after = threads()
+        sender.start()
+        time.sleep(1.5)
     finally:
-        viewer.close()
-    assert after - before < 6, f"{after - before} threads more after about 40 layout resends"
+        stop.set()
+        sender.join()
+        webviewer.BLUEPRINT_SECONDS = seconds
+    rec.flush()
+    sent = len(memory.drain_as_bytes()) / one
+    assert sent >= 10, f"about {sent:.1f} layouts sent in 1.5 s at one per 0.05 s"
+    assert threads() - before < 4, f"{threads() - before} threads more after about {sent:.0f} layout resends"
