@@ -257,7 +257,7 @@ class VizConfig:
     actors: int = 1  # how many actors (ids 0..n-1) log images
     grpc_port: int = 9876  # --viewer: port of the gRPC server asrse3 train serves and every role streams to
     web_port: int = 9090  # --viewer web: port of the web viewer page
-    server_memory: str = "1GiB"  # --viewer: data the gRPC server keeps for a viewer that connects late
+    server_memory: str = "1MiB"  # --viewer: newest data the server replays to a late viewer
     bind: str = "127.0.0.1"  # --viewer: the address the gRPC server and web viewer listen on (0.0.0.0: all)
     probe_every: int = 10  # learner steps between Rerun logs of a fixed expert state's Q-maps (0: off)
 

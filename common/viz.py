@@ -35,6 +35,11 @@ from common.config import VizConfig
 log = logging.getLogger(__name__)
 
 CLOSE_SECONDS = 2.0
+# Rows of one entity are sent together as one chunk at most this often. Rerun's default for a network sink
+# is 8 ms, which makes every logged row a chunk of its own; a browser that opens late ingests about 10 ms of
+# chunks per frame, and one row per chunk was more than a software-rendered viewer on a busy host could
+# take in.
+FLUSH_SECONDS = 5.0
 BAR_WIDTH, BAR_GAP = 6, 3  # pixels of the q1 colour bar and the gap before it
 CHOSEN_RGB = (230, 40, 40)
 EXPERT_RGB = (255, 255, 255)  # the probe's expert action (learner/probe/*)
@@ -202,7 +207,8 @@ class Viz:
         self.rr = rr
         self.axes = level_axes(self.grid)
         _viridis()  # its matplotlib import now, not in the first logged step
-        self.rec = rr.RecordingStream("asrse3", recording_id=run)
+        batching = rr.ChunkBatcherConfig(flush_tick=FLUSH_SECONDS)
+        self.rec = rr.RecordingStream("asrse3", recording_id=run, batcher_config=batching)
         if cfg.connect:
             self.rec.connect_grpc(cfg.connect)
         elif cfg.save:

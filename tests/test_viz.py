@@ -153,3 +153,39 @@ def test_close_does_not_wait_on_a_viewer_that_is_gone(tmp_path):
     t0 = time.monotonic()
     viz.close()
     assert time.monotonic() - t0 < 5.0
+
+
+def test_a_role_streams_many_rows_per_chunk_to_a_viewer(tmp_path):
+    """Over gRPC Rerun flushes every 8 ms by default, one chunk per logged row; the roles batch for
+    ``FLUSH_SECONDS`` instead, so a browser that opens late has far fewer chunks to take in."""
+    import time
+
+    from conftest import free_port
+
+    rerun = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    port, saved = free_port(), tmp_path / "served.rrd"
+    server = subprocess.Popen(
+        [rerun, "--serve-grpc", "--port", str(port), "--save", str(saved)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        time.sleep(2.0)
+        viz = Viz(VizConfig(enabled=True, connect=f"rerun+http://127.0.0.1:{port}/proxy"), "batch", "learner")
+        for step in range(60):  # a learner's curves at 60 steps/s for a second
+            viz.log_curves({"learner/loss/td": 1.0 / (step + 1), "learner/td_error": 0.5}, learner_step=step)
+            time.sleep(1 / 60)
+        viz.close()
+        time.sleep(1.0)
+    finally:
+        server.terminate()
+        server.wait()
+    stats = subprocess.run([rerun, "rrd", "stats", str(saved)], capture_output=True, text=True, timeout=120)
+    assert stats.returncode == 0, stats.stderr
+    chunks = dict(re.findall(r"^(/learner/\S+): (\d+)$", stats.stdout, re.M))
+    assert chunk_rows(saved)["/learner/loss/td"] == 60
+    assert set(chunks) == {"/learner/loss/td", "/learner/td_error"}, stats.stdout
+    assert all(int(n) <= 3 for n in chunks.values()), f"60 rows per entity arrived as {chunks} chunks"
+
+
+def chunk_rows(path: Path) -> dict[str, int]:
+    return {entity: rows for entity, (rows, _) in recording_chunks(path).items()}

@@ -293,6 +293,23 @@ def test_viewer_ports_listen_on_loopback_only():
         server.wait()
 
 
+def test_a_port_in_use_is_named_before_any_server_starts():
+    """A second run's viewer on the first one's ports: the gRPC port used to look ready (the other run's
+    server answered) and the error named the CLI's hidden page port instead."""
+    from common.errors import UsageError
+    from common.ops.webviewer import serve
+
+    for taken in ("grpc", "web"):
+        grpc_port, web_port = free_port(), free_port()
+        with socket.socket() as other:
+            other.bind(("127.0.0.1", grpc_port if taken == "grpc" else web_port))
+            other.listen()
+            with pytest.raises(UsageError) as err:
+                serve("porttest", grpc_port, web_port)
+        port, key = (grpc_port, "viz.grpc_port") if taken == "grpc" else (web_port, "viz.web_port")
+        assert str(err.value) == f"port {port} is in use (another run's viewer?): stop that run or set {key}"
+
+
 @pytest.mark.parametrize("how", ["terminate", "kill"])
 def test_the_rerun_server_ends_with_its_parent(how):
     """Closing the viewer (SIGTERM) or killing its process (SIGKILL) leaves no rerun server behind: the rerun

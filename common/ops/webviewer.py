@@ -4,8 +4,8 @@ A headless host (a cluster's learner node, a machine without a display) cannot s
 process that lives as long as the run (``asrse3 train``'s supervisor, or ``asrse3 metrics``) serves:
 
 - a gRPC server (``viz.grpc_port``, default 9876) that the roles' ``connect_grpc`` streams into; it buffers up
-  to ``viz.server_memory`` of data (the oldest is dropped first) and sends a browser that connects the newest
-  data first, so a page opened late starts at the live edge instead of replaying the run from its start;
+  to ``viz.server_memory`` of the newest data (1 MiB; the oldest is dropped first) and sends it to a browser
+  that connects, newest first, so a page opened late starts at the live edge instead of replaying the run;
 - the web viewer (``viz.web_port``, default 9090), a static page that connects to that server; the run's
   layout (blueprint) is sent again every ``BLUEPRINT_SECONDS`` so that a late browser gets it among the newest.
 
@@ -140,6 +140,17 @@ def _die_with_parent() -> None:
     libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
 
 
+def _in_use(host: str, port: int) -> bool:
+    """Whether another process listens on ``host:port`` (bound as the rerun CLI binds, with SO_REUSEADDR)."""
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return True
+    return False
+
+
 def _wait_listening(proc: subprocess.Popen, host: str, port: int) -> None:
     """Return once ``host:port`` accepts; a ``UsageError`` when the server exited or is too slow."""
     deadline = time.monotonic() + START_SECONDS
@@ -159,7 +170,7 @@ def serve(
     run: str,
     grpc_port: int = 9876,
     web_port: int = 9090,
-    memory: str = "1GiB",
+    memory: str = "1MiB",
     blueprint: Any = None,
     bind: str = "127.0.0.1",
 ) -> WebViewer:
@@ -167,6 +178,10 @@ def serve(
     child process, newest data first to a new viewer) and send it ``blueprint`` as the default layout."""
     import rerun as rr
 
+    host = "127.0.0.1" if bind in ("127.0.0.1", "0.0.0.0", "::", "localhost") else bind
+    for port, key in ((grpc_port, "viz.grpc_port"), (web_port, "viz.web_port")):
+        if _in_use({"::": "127.0.0.1", "localhost": "127.0.0.1"}.get(bind, bind), port):
+            raise UsageError(f"port {port} is in use (another run's viewer?): stop that run or set {key}")
     exe = rerun_binary()
     inner = _free_loopback_port()  # the CLI's own page server; the browser sees it through PageServer
     cmd = [
@@ -178,7 +193,6 @@ def serve(
         cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         env=env, start_new_session=True, preexec_fn=_die_with_parent if sys.platform == "linux" else None,
     )  # fmt: skip
-    host = "127.0.0.1" if bind in ("127.0.0.1", "0.0.0.0", "::", "localhost") else bind
     _wait_listening(proc, host, grpc_port)
     _wait_listening(proc, host, inner)
     try:
