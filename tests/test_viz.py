@@ -162,7 +162,9 @@ def test_a_role_streams_many_rows_per_chunk_to_a_viewer(tmp_path):
 
     from conftest import free_port
 
-    rerun = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    from common.ops.webviewer import rerun_binary
+
+    rerun = rerun_binary()  # the executable itself: stopping the `rerun` wrapper script would orphan it
     port, saved = free_port(), tmp_path / "served.rrd"
     server = subprocess.Popen(
         [rerun, "--serve-grpc", "--port", str(port), "--save", str(saved)],
