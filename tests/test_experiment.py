@@ -153,6 +153,7 @@ def test_vanilla_dqn_presets_start_learning_after_the_authors_training_offset():
 
 
 @pytest.mark.slow
+@pytest.mark.filterwarnings("error::UserWarning")  # its figure has no curve: it says so, legend-less
 def test_an_expert_only_arm_pretrains_and_is_evaluated_without_self_play(tmp_path):
     """A ``selfplay: false`` arm end to end with real commands: expert data, ``asrse3 pretrain`` for its steps,
     ``asrse3 eval``; no self-play episode is played (no episodes.csv) and the checkpoint holds its steps."""

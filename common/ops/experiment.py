@@ -311,7 +311,10 @@ def plot(exp: Experiment, data: dict[tuple[str, str], np.ndarray], path: Path, w
             ylim=(-0.02, 1.02),
         )
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+        else:  # e.g. only expert-only arms: their evaluations are in the table, not on a curve
+            ax.text(0.5, 0.5, "no self-play episodes", ha="center", va="center", transform=ax.transAxes)
     fig.suptitle(textwrap.fill(exp.title, 55 * len(exp.tasks)), fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
