@@ -9,18 +9,21 @@ skipped without them. The 0.41 web viewer takes ~40 s to render under SwiftShade
 from __future__ import annotations
 
 import base64
+import re
 import shutil
+import signal
 import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 from urllib.parse import urlparse
 
 import numpy as np
 import pytest
-from conftest import ROOT, free_port
+from conftest import ROOT, free_port, train_command
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
@@ -223,6 +226,93 @@ def test_browser_opened_late_starts_at_the_live_edge(tmp_path):
     )
 
 
+# A browser opened into a real run: how long its time cursor may take to reach the live edge. Measured here
+# 2026-12-24 (AMD EPYC, 2 vCPUs, SwiftShader): 60 s in this test's run, 32-51 s in the default 10-minute run.
+LIVE_EDGE_SECONDS = 120.0
+
+
+def _follow(page: str, profile: Path, shot: Path, behind_s: float) -> tuple[list, float, set[str]]:
+    """Open ``page`` and read its live state (``window.asrse3_live``, the note's display) every 2 s until the
+    time cursor is within ``behind_s`` of the run with a Q-map drawn, or ``LIVE_EDGE_SECONDS`` pass. Returns the
+    readings (seconds after opening, state, note display), the last screenshot's yellow share and the hosts."""
+    from playwright.sync_api import sync_playwright
+
+    readings, yellow, hosts = [], 0.0, set()
+
+    def log_host(route):  # noqa: ANN001 - playwright Route
+        host = urlparse(route.request.url).hostname or ""
+        hosts.add(host)
+        (route.continue_ if host in LOCAL or not host else route.abort)()
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch_persistent_context(
+            str(profile), executable_path=CHROMIUM, args=FLAGS, headless=True, viewport={"width": 1600, "height": 900}
+        )  # fmt: skip
+        browser.route("**/*", log_host)
+        try:
+            tab = browser.pages[0] if browser.pages else browser.new_page()
+            t0 = time.monotonic()
+            tab.goto(page, wait_until="load", timeout=30_000)
+            cdp = browser.new_cdp_session(tab)
+            while time.monotonic() - t0 < LIVE_EDGE_SECONDS and yellow <= DATA_YELLOW:
+                time.sleep(2.0)
+                live, note = tab.evaluate("[window.asrse3_live, getComputedStyle(asrse3_wait).display]")
+                readings.append((time.monotonic() - t0, live, note))
+                if live["lag_s"] is not None and live["lag_s"] <= behind_s:
+                    shot.write_bytes(base64.b64decode(cdp.send("Page.captureScreenshot")["data"]))
+                    yellow = _fraction(shot, YELLOW)
+        finally:
+            browser.close()
+    return readings, yellow, hosts
+
+
+@pytest.mark.slow
+def test_a_browser_opened_into_a_real_run_reaches_its_live_edge(tmp_path, expert_file):
+    """``asrse3 train --viewer web`` for real; a browser opened once self-play runs must follow the run's
+    newest data (its time cursor, read from the page, within ``BEHIND_S`` of the run's clock) with a Q-map
+    drawn, and hide its "behind the run" note there."""
+    pytest.importorskip("playwright.sync_api")
+    if not Path(CHROMIUM).exists():
+        pytest.skip("needs Debian's chromium (apt-get install -y chromium)")
+    from common.ops.webpage import BEHIND_S
+
+    grpc_port, web_port = free_port(), free_port()
+    sets = ("learner.pretrain_steps=10", "learner.batch_size=8", "replay.min_size=8", "viz.every=2",
+            f"viz.grpc_port={grpc_port}", f"viz.web_port={web_port}")  # fmt: skip
+    budget = ("--actors", "1", "--minutes", "6", "--viewer", "web")
+    run = subprocess.Popen(
+        train_command(tmp_path / "run", expert_file, *budget, sets=sets),
+        cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+    )  # fmt: skip
+    err: list[str] = []
+    reader = threading.Thread(target=lambda: err.extend(run.stderr), daemon=True)
+    reader.start()
+    shot = tmp_path / "live.png"
+    try:
+        deadline = time.monotonic() + 240
+        while not any("phase=selfplay" in line for line in err):  # a Q-map needs an actor's episode
+            assert run.poll() is None and time.monotonic() < deadline, "".join(err[-30:])
+            time.sleep(2.0)
+        time.sleep(30.0)  # the server holds the run's recent data; the browser comes late
+        readings, yellow, hosts = _follow(
+            f"http://localhost:{web_port}/", tmp_path / "profile", shot, BEHIND_S
+        )
+    finally:
+        run.send_signal(signal.SIGINT)  # Ctrl-C: every role stops, the run folder stays whole
+        code = run.wait(timeout=120)
+        reader.join(timeout=10)
+    assert readings, "the page never loaded"
+    took, live, note = readings[-1]
+    print(f"{took:.0f} s after opening: {live}; lags {[(round(t), r['lag_s']) for t, r, _ in readings]}")
+    assert code == 130, "".join(err[-30:])  # 128 + SIGINT: stopped by Ctrl-C, summary written
+    assert hosts - LOCAL - {""} == set(), f"the page asked outside hosts: {sorted(hosts - LOCAL)}"
+    assert live["lag_s"] is not None and live["lag_s"] <= BEHIND_S, (
+        f"the viewer's time cursor was {live['lag_s']} s behind the run {took:.0f} s after opening the page"
+    )
+    assert yellow > DATA_YELLOW, f"at the live edge but no Q-map drawn (screenshot {shot})"
+    assert note == "none", "the page still says it is behind the run at the live edge"
+
+
 def test_page_server_redirects_to_the_live_page_and_blocks_outside_hosts():
     import urllib.request
 
@@ -240,6 +330,8 @@ def test_page_server_redirects_to_the_live_page_and_blocks_outside_hosts():
         assert f"connect-src 'self' http://*:{grpc_port}" in policy and "default-src 'self'" in policy
         assert "fonts.googleapis" not in html and "Loading the asrse3 live viewer" in html
         assert "on_viewer_event: asrse3_viewer_event" in html and "Connecting to the live run" in html
+        served_ms = int(re.search(r"const asrse3_clock_offset_ms = (\d+) - Date.now\(\);", html).group(1))
+        assert abs(served_ms / 1000 - time.time()) < 10, "the page carries the run host's clock, in ms"
         wasm = urllib.request.urlopen(f"http://127.0.0.1:{web_port}/re_viewer_bg.wasm", timeout=30)
         assert wasm.headers["Content-Security-Policy"] == policy and wasm.read(4) == b"\0asm"
     finally:

@@ -11,7 +11,9 @@ server or the url: the page links Google Fonts, and the .wasm sends analytics to
 - ``index.html`` without the font links (the text falls back to the browser's sans-serif; the viewer
   draws with the fonts inside its .wasm), with a loading text while the .wasm loads, and a "connecting to
   the live run" note over the started viewer until its first event (``on_viewer_event``: a recording
-  opened), where Rerun would show its welcome page;
+  opened), where Rerun would show its welcome page, and then "the viewer is N s behind the run" while its
+  time cursor follows the run more than ``BEHIND_S`` behind it (a late browser on a slow machine takes in
+  the server's recent data before it reaches the live edge);
 - ``/`` without ``?url=`` redirected to the page with the run's gRPC url, the welcome screen hidden and the
   browser's stored viewer state off (``persist=0``: a state saved by an earlier visit, such as a paused
   time cursor, would keep a new visit away from the live edge).
@@ -23,6 +25,7 @@ import http.server
 import re
 import shutil
 import threading
+import time
 import urllib.error
 import urllib.request
 from urllib.parse import quote
@@ -32,20 +35,50 @@ LOADING = (
     '<p class="subdued">it opens at the newest data of the run</p>'
     '<p class="subdued" id="status"></p>'
 )
-# Over the started viewer until its first event (a recording opened: the run's data is arriving).
+# Over the started viewer until its first event (a recording opened: the run's data is arriving), then
+# whenever its time cursor is more than BEHIND_S behind the run's clock while it follows the run (the
+# viewer stops at the moment it connected while it takes in the server's recent data). The cursor comes from
+# the viewer's time_update events (the wall_time timeline, in ns since the epoch); the run's clock is the
+# page server's, sent with the page, so a browser whose clock is off still reads the lag right. A paused
+# cursor or another timeline is the user's choice: no note. ``window.asrse3_live`` holds the cursor and lag.
+BEHIND_S = 10
 WAITING = """
     <div id="asrse3_wait" style="display:none; position:absolute; top:40%; left:50%; z-index:10;
       transform:translate(-50%,-50%); background:#141414e6; padding:1rem 2rem; border-radius:8px;
       pointer-events:none; text-align:center">
-      <p class="strong">Connecting to the live run…</p>
-      <p class="subdued">waiting for its data; the viewer starts at the newest and follows it</p>
+      <p class="strong" id="asrse3_wait_title">Connecting to the live run…</p>
+      <p class="subdued" id="asrse3_wait_text">waiting for its data; the viewer starts at the newest and follows it</p>
     </div>
     <script>
+      const asrse3_clock_offset_ms = ASRSE3_SERVER_MS - Date.now();
+      window.asrse3_live = {cursor_ms: null, lag_s: null, following: true, timeline: "wall_time"};
       function asrse3_viewer_event(event_json) {
-        document.getElementById("asrse3_wait").style.display = "none";
+        const ev = JSON.parse(event_json), live = window.asrse3_live;
+        if (ev.type === "timeline_change") live.timeline = ev.timeline;
+        if (ev.type === "pause" || ev.type === "play") live.following = ev.type === "play";
+        if ((ev.type === "time_update" || ev.type === "timeline_change") && live.timeline === "wall_time") {
+          live.cursor_ms = ev.time / 1e6;
+        }
+        asrse3_show_lag();
       }
+      function asrse3_show_lag() {  // on each event, and each second: a viewer busy taking in data sends none
+        const live = window.asrse3_live, wait = document.getElementById("asrse3_wait");
+        if (live.cursor_ms === null) { wait.style.display = "none"; return; }
+        live.lag_s = (Date.now() + asrse3_clock_offset_ms - live.cursor_ms) / 1000;
+        if (live.lag_s <= BEHIND_S || !live.following || live.timeline !== "wall_time") {
+          wait.style.display = "none";
+          return;
+        }
+        document.getElementById("asrse3_wait_title").textContent =
+          "The viewer is " + Math.round(live.lag_s) + " s behind the run";
+        document.getElementById("asrse3_wait_text").textContent =
+          "it is taking in the run's recent data and follows the newest as fast as this browser draws";
+        wait.style.top = "8%";
+        wait.style.display = "block";
+      }
+      setInterval(() => { if (window.asrse3_live.cursor_ms !== null) asrse3_show_lag(); }, 1000);
     </script>
-"""
+""".replace("BEHIND_S", str(BEHIND_S))
 FORWARDED = ("content-type", "rerun-final-length", "content-encoding", "cache-control", "last-modified")
 
 
@@ -90,7 +123,7 @@ class _Handler(http.server.BaseHTTPRequestHandler):
             self.end_headers()
             return
         if path.startswith("/?") or path.startswith("/index.html"):
-            body = srv.index().encode()
+            body = srv.index().replace("ASRSE3_SERVER_MS", str(int(time.time() * 1000))).encode()
             self._head(200, {"content-type": "text/html; charset=utf-8"}, len(body))
             self.wfile.write(body)
             return
