@@ -9,6 +9,7 @@ skipped without them. The 0.41 web viewer takes ~40 s to render under SwiftShade
 from __future__ import annotations
 
 import base64
+import contextlib
 import re
 import shutil
 import signal
@@ -87,9 +88,39 @@ def _fraction(png: Path, colour: np.ndarray) -> float:
     return float((np.abs(rgb - colour).max(axis=-1) <= 12).mean())
 
 
+@contextlib.contextmanager
+def _page(page: str, profile: Path, hosts: set[str], load_s: float = 30.0):
+    """Headless Chromium on ``page`` (1600x900, software GL), every request's host added to ``hosts`` and the
+    outside ones refused; yields the tab and a CDP session (its screenshot does not wait for the page to go
+    idle) once the page has loaded."""
+    from playwright.sync_api import sync_playwright
+
+    def log_host(route):  # noqa: ANN001 - playwright Route
+        host = urlparse(route.request.url).hostname or ""
+        hosts.add(host)
+        (route.continue_ if host in LOCAL or not host else route.abort)()
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch_persistent_context(
+            str(profile), executable_path=CHROMIUM, args=FLAGS, headless=True, viewport={"width": 1600, "height": 900}
+        )  # fmt: skip
+        browser.route("**/*", log_host)
+        try:
+            tab = browser.pages[0] if browser.pages else browser.new_page()
+            tab.goto(page, wait_until="load", timeout=load_s * 1000)
+            yield tab, browser.new_cdp_session(tab)
+        finally:
+            browser.close()
+
+
+def _screenshot(cdp, shot: Path) -> Path:  # noqa: ANN001 - playwright CDPSession
+    shot.write_bytes(base64.b64decode(cdp.send("Page.captureScreenshot")["data"]))
+    return shot
+
+
 @pytest.mark.slow
 def test_browser_renders_streamed_recording(tmp_path):
-    playwright = pytest.importorskip("playwright.sync_api")
+    pytest.importorskip("playwright.sync_api")
     if not Path(CHROMIUM).exists():
         pytest.skip("needs Debian's chromium (apt-get install -y chromium)")
     grpc_port, web_port, server = _start_server(150)
@@ -101,30 +132,13 @@ def test_browser_renders_streamed_recording(tmp_path):
         )
         assert role.returncode == 0, role.stderr.decode()
         shot = tmp_path / "viewer.png"
-        with playwright.sync_playwright() as pw:
-            browser = pw.chromium.launch_persistent_context(
-                str(tmp_path / "profile"), executable_path=CHROMIUM, args=FLAGS, headless=True,
-                viewport={"width": 1600, "height": 900},
-            )  # fmt: skip
-            hosts: set[str] = set()
-
-            def log_host(route):  # noqa: ANN001 - playwright Route: every request, outside ones refused
-                host = urlparse(route.request.url).hostname or ""
-                hosts.add(host)
-                (route.continue_ if host in LOCAL or not host else route.abort)()
-
-            browser.route("**/*", log_host)
-            try:
-                tab = browser.pages[0] if browser.pages else browser.new_page()
-                tab.goto(page, wait_until="load", timeout=30_000)
-                cdp = browser.new_cdp_session(tab)  # its screenshot does not wait for the page to go idle
-                deadline, yellow, red = time.monotonic() + 100.0, 0.0, 0.0
-                while time.monotonic() < deadline and not (yellow > 1e-4 and red > 1e-5):
-                    time.sleep(5.0)
-                    shot.write_bytes(base64.b64decode(cdp.send("Page.captureScreenshot")["data"]))
-                    yellow, red = _fraction(shot, YELLOW), _fraction(shot, RED)
-            finally:
-                browser.close()
+        hosts: set[str] = set()
+        with _page(page, tmp_path / "profile", hosts) as (_, cdp):
+            deadline, yellow, red = time.monotonic() + 100.0, 0.0, 0.0
+            while time.monotonic() < deadline and not (yellow > 1e-4 and red > 1e-5):
+                time.sleep(5.0)
+                _screenshot(cdp, shot)
+                yellow, red = _fraction(shot, YELLOW), _fraction(shot, RED)
         assert hosts - LOCAL - {""} == set(), f"the page asked outside hosts: {sorted(hosts - LOCAL)}"
         assert yellow > 1e-4, f"no Q-map pixels in the rendered page after 100 s (screenshot {shot})"
         assert red > 1e-5, f"no chosen-bin pixels in the rendered page (screenshot {shot})"
@@ -164,34 +178,15 @@ def _watch(page: str, profile: Path, shot: Path, seconds: float) -> tuple[float,
     """Open ``page`` in headless Chromium and screenshot it every 2 s until a Q-map is drawn (the page's
     viridis yellow > ``DATA_YELLOW``) or ``seconds`` pass. Returns that screenshot's yellow share, the page's
     loading text, every host the page asked for (outside ones refused) and the seconds from opening to it."""
-    from playwright.sync_api import sync_playwright
-
     hosts: set[str] = set()
-
-    def log_host(route):  # noqa: ANN001 - playwright Route
-        host = urlparse(route.request.url).hostname or ""
-        hosts.add(host)
-        (route.continue_ if host in LOCAL or not host else route.abort)()
-
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch_persistent_context(
-            str(profile), executable_path=CHROMIUM, args=FLAGS, headless=True, viewport={"width": 1600, "height": 900}
-        )  # fmt: skip
-        browser.route("**/*", log_host)
-        try:
-            tab = browser.pages[0] if browser.pages else browser.new_page()
-            t0 = time.monotonic()
-            tab.goto(page, wait_until="load", timeout=20_000)
-            loading = tab.text_content("#center_text") or ""
-            cdp = browser.new_cdp_session(tab)
-            yellow = 0.0
-            while time.monotonic() - t0 < seconds and yellow <= DATA_YELLOW:
-                time.sleep(2.0)
-                shot.write_bytes(base64.b64decode(cdp.send("Page.captureScreenshot")["data"]))
-                yellow = _fraction(shot, YELLOW)
-            return yellow, loading, hosts, time.monotonic() - t0
-        finally:
-            browser.close()
+    t0 = time.monotonic()
+    with _page(page, profile, hosts, load_s=20.0) as (tab, cdp):
+        loading = tab.text_content("#center_text") or ""
+        yellow = 0.0
+        while time.monotonic() - t0 < seconds and yellow <= DATA_YELLOW:
+            time.sleep(2.0)
+            yellow = _fraction(_screenshot(cdp, shot), YELLOW)
+    return yellow, loading, hosts, time.monotonic() - t0
 
 
 @pytest.mark.slow
@@ -235,34 +230,15 @@ def _follow(page: str, profile: Path, shot: Path, behind_s: float) -> tuple[list
     """Open ``page`` and read its live state (``window.asrse3_live``, the note's display) every 2 s until the
     time cursor is within ``behind_s`` of the run with a Q-map drawn, or ``LIVE_EDGE_SECONDS`` pass. Returns the
     readings (seconds after opening, state, note display), the last screenshot's yellow share and the hosts."""
-    from playwright.sync_api import sync_playwright
-
     readings, yellow, hosts = [], 0.0, set()
-
-    def log_host(route):  # noqa: ANN001 - playwright Route
-        host = urlparse(route.request.url).hostname or ""
-        hosts.add(host)
-        (route.continue_ if host in LOCAL or not host else route.abort)()
-
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch_persistent_context(
-            str(profile), executable_path=CHROMIUM, args=FLAGS, headless=True, viewport={"width": 1600, "height": 900}
-        )  # fmt: skip
-        browser.route("**/*", log_host)
-        try:
-            tab = browser.pages[0] if browser.pages else browser.new_page()
-            t0 = time.monotonic()
-            tab.goto(page, wait_until="load", timeout=30_000)
-            cdp = browser.new_cdp_session(tab)
-            while time.monotonic() - t0 < LIVE_EDGE_SECONDS and yellow <= DATA_YELLOW:
-                time.sleep(2.0)
-                live, note = tab.evaluate("[window.asrse3_live, getComputedStyle(asrse3_wait).display]")
-                readings.append((time.monotonic() - t0, live, note))
-                if live["lag_s"] is not None and live["lag_s"] <= behind_s:
-                    shot.write_bytes(base64.b64decode(cdp.send("Page.captureScreenshot")["data"]))
-                    yellow = _fraction(shot, YELLOW)
-        finally:
-            browser.close()
+    t0 = time.monotonic()
+    with _page(page, profile, hosts) as (tab, cdp):
+        while time.monotonic() - t0 < LIVE_EDGE_SECONDS and yellow <= DATA_YELLOW:
+            time.sleep(2.0)
+            live, note = tab.evaluate("[window.asrse3_live, getComputedStyle(asrse3_wait).display]")
+            readings.append((time.monotonic() - t0, live, note))
+            if live["lag_s"] is not None and live["lag_s"] <= behind_s:
+                yellow = _fraction(_screenshot(cdp, shot), YELLOW)
     return readings, yellow, hosts
 
 

@@ -178,9 +178,10 @@ def serve(
     child process, newest data first to a new viewer) and send it ``blueprint`` as the default layout."""
     import rerun as rr
 
-    host = "127.0.0.1" if bind in ("127.0.0.1", "0.0.0.0", "::", "localhost") else bind
+    host = "127.0.0.1" if bind in ("127.0.0.1", "0.0.0.0", "::", "localhost") else bind  # where to reach it
+    listen = {"::": "0.0.0.0", "localhost": "127.0.0.1"}.get(bind, bind)  # where it will listen (IPv4 form)
     for port, key in ((grpc_port, "viz.grpc_port"), (web_port, "viz.web_port")):
-        if _in_use({"::": "127.0.0.1", "localhost": "127.0.0.1"}.get(bind, bind), port):
+        if _in_use(listen, port):
             raise UsageError(f"port {port} is in use (another run's viewer?): stop that run or set {key}")
     exe = rerun_binary()
     inner = _free_loopback_port()  # the CLI's own page server; the browser sees it through PageServer
